@@ -1,0 +1,1 @@
+"""Shared by the tracker and the robot daemon: geometry, messages and codec, key expressions, transport config."""

@@ -15,6 +15,16 @@ import numpy as np
 
 __all__ = ["CameraIntrinsics", "check_points_2d", "check_points_3d"]
 
+# OpenCV's default runs a fixed 5 iterations, which leaves ~0.2 mm at 3 m in the image corners of a
+# D435 lens; iterate to convergence instead.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+
+
+def _undistort_points(pixels, K, D):
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4.x (Pupil ships 4.8)
+        return cv2.undistortPointsIter(pixels, K, D, None, K, _UNDISTORT_CRITERIA)
+    return cv2.undistortPoints(pixels, K, D, R=None, P=K, criteria=_UNDISTORT_CRITERIA)  # OpenCV 5.x
+
 
 def check_points_2d(points, *, name: str = "points_px") -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
@@ -145,8 +155,7 @@ class CameraIntrinsics:
         pixels = check_points_2d(pixels_px)
         if not self.has_distortion or len(pixels) == 0:
             return pixels.copy()
-        undistorted = cv2.undistortPoints(pixels.reshape(-1, 1, 2), self.K, self.D, P=self.K)
-        return undistorted.reshape(-1, 2)
+        return _undistort_points(pixels.reshape(-1, 1, 2), self.K, self.D).reshape(-1, 2)
 
     def rays(self, pixels_px, *, distorted: bool = True) -> np.ndarray:
         """Viewing rays (N, 3) with z = 1 in the camera frame for pixels (N, 2)."""

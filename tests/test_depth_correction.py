@@ -1,0 +1,147 @@
+"""Depth correction (thesis Eq. 4.1) and its fit, pinned to the thesis Table 1 and Table 4."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pupil_plugin.core.depth_correction import (
+    THESIS_DEPTH_COEFFICIENTS,
+    DepthCorrection,
+    NoDepthFit,
+    fit_depth_correction,
+    wall_statistics,
+)
+
+# Thesis Table 1 (measured wall depth, 100 frames) and Table 4 (after the correction), millimetres.
+TRUE_MM = np.array([750.0, 1250.0, 1750.0, 2250.0, 2750.0])
+TABLE1_MEAN_MM = np.array([740.6, 1268.5, 1784.1, 2303.3, 2838.9])
+TABLE1_STD_MM = np.array([2.0, 2.8, 6.9, 11.6, 29.3])
+TABLE4_MEAN_MM = np.array([749.9, 1250.1, 1749.2, 2249.3, 2748.4])
+
+
+def test_thesis_polynomial_reproduces_table4():
+    corrected_mm = DepthCorrection().apply(TABLE1_MEAN_MM / 1000) * 1000
+    np.testing.assert_allclose(corrected_mm, TABLE4_MEAN_MM, atol=0.2)
+
+
+def test_thesis_polynomial_by_hand():
+    z = 2.0
+    expected = -0.0158 * z**3 + 0.0798 * z**2 + 0.8361 * z + 0.0933
+    assert DepthCorrection().apply(np.array([z]))[0] == pytest.approx(expected, abs=1e-12)
+    assert DepthCorrection().coefficients == THESIS_DEPTH_COEFFICIENTS
+
+
+def test_fitting_table1_reproduces_table4():
+    fit = fit_depth_correction(TRUE_MM / 1000, TABLE1_MEAN_MM / 1000)
+    assert fit
+    corrected_mm = fit.correction.apply(TABLE1_MEAN_MM / 1000) * 1000
+    np.testing.assert_allclose(corrected_mm, fit.corrected_m * 1000, atol=1e-9)
+    # Within 1 mm of Table 4 up to 2250 mm. At 2750 mm Table 4 itself is 1.6 mm short of the truth (the thesis
+    # polynomial was not fitted to these averages, see below); the least-squares fit lands within 1.6 mm of it.
+    assert np.all(np.abs(corrected_mm - TABLE4_MEAN_MM)[:4] <= 1.0)
+    assert abs(corrected_mm[4] - TABLE4_MEAN_MM[4]) <= 1.6
+    # And it corrects the averages to within 0.35 mm of the true distances (thesis: 1.6 mm).
+    assert np.max(np.abs(corrected_mm - TRUE_MM)) <= 0.35
+    np.testing.assert_allclose(fit.correction.coefficients, THESIS_DEPTH_COEFFICIENTS, atol=1e-3)
+
+
+def test_thesis_polynomial_is_not_the_least_squares_fit_of_table1():
+    # A least-squares polynomial with a constant term has residuals summing to zero; the thesis's sum to −2.9 mm,
+    # so it came from other data (per-pixel captures), which is why no fit of Table 1 reproduces Table 4 exactly.
+    residuals_mm = DepthCorrection().apply(TABLE1_MEAN_MM / 1000) * 1000 - TRUE_MM
+    assert residuals_mm.sum() == pytest.approx(-2.9, abs=0.05)
+    fit = fit_depth_correction(TRUE_MM / 1000, TABLE1_MEAN_MM / 1000)
+    assert abs(fit.residuals_m.sum()) < 1e-12
+
+
+def test_std_weighted_fit_is_weighted_least_squares():
+    fit = fit_depth_correction(TRUE_MM / 1000, TABLE1_MEAN_MM / 1000, std_m=TABLE1_STD_MM / 1000)
+    weights = 1.0 / TABLE1_STD_MM
+    design = np.vander(TABLE1_MEAN_MM / 1000, 4)
+    expected, *_ = np.linalg.lstsq(design * weights[:, None], TRUE_MM / 1000 * weights, rcond=None)
+    np.testing.assert_allclose(fit.correction.coefficients, expected, rtol=1e-8)
+    # Trusting the precise near walls more moves the far-wall residual, never above its own spread.
+    assert np.all(np.abs(fit.residuals_m) <= TABLE1_STD_MM / 1000)
+
+
+def test_fit_recovers_a_known_polynomial():
+    rng = np.random.default_rng(1)
+    true = np.linspace(0.6, 3.2, 12)
+    coefficients = (0.01, -0.03, 1.05, -0.02)
+    # measured such that polyval(coefficients, measured) == true: invert numerically
+    grid = np.linspace(0.3, 4.0, 200001)
+    measured = np.interp(true, np.polyval(coefficients, grid), grid) + rng.normal(0, 1e-7, 12)
+    fit = fit_depth_correction(true, measured)
+    np.testing.assert_allclose(fit.correction.coefficients, coefficients, atol=1e-4)
+    assert fit.rms_m < 1e-6
+
+
+def test_apply_keeps_invalid_pixels_invalid_and_the_dtype():
+    depth = np.array([[0.0, np.nan, 2.0], [-1.0, np.inf, 1.0]], dtype=np.float32)
+    out = DepthCorrection().apply(depth)
+    assert out.dtype == np.float32 and out.shape == depth.shape
+    assert out[0, 0] == 0 and out[0, 1] == 0 and out[1, 0] == 0 and out[1, 1] == 0
+    assert out[0, 2] == pytest.approx(np.polyval(THESIS_DEPTH_COEFFICIENTS, 2.0), abs=1e-6)
+    assert DepthCorrection().apply([1, 2]).dtype == np.float64
+
+
+def test_identity():
+    depth = np.array([0.0, 0.5, 2.5])
+    np.testing.assert_array_equal(DepthCorrection.identity().apply(depth), depth)
+    assert DepthCorrection((0.0, 1.0, 0.0)).is_identity
+    assert not DepthCorrection().is_identity
+
+
+def test_toml_snippet_round_trips():
+    import tomllib
+
+    correction = DepthCorrection((-0.01581954, 0.08019901, 0.83551345, 0.0936048))
+    parsed = tomllib.loads(correction.to_toml(comment="from 5 walls"))
+    assert DepthCorrection(parsed["depth_correction"]["coefficients"]) == correction
+
+
+@pytest.mark.parametrize("coefficients", [(), (np.nan, 1.0), ("a",)])
+def test_bad_coefficients_raise(coefficients):
+    with pytest.raises(ValueError):
+        DepthCorrection(coefficients)
+
+
+@pytest.mark.parametrize(
+    ("true", "measured", "std", "reason"),
+    [
+        ([1, 2, 3], [1, 2, 3], None, "3 distinct"),
+        ([1, 2, 3, 4], [1, 1, 1, 1], None, "1 distinct"),
+        ([1, 2, 3, 4], [1, 2, np.nan, 4], None, "non-finite"),
+        ([1, 2, 3, 4], [1, 2, 0, 4], None, "positive"),
+        ([1, 2, 3, 4], [1, 2, 3, 4], [1, 1, 0, 1], "standard deviations"),
+    ],
+)
+def test_fit_refuses_what_cannot_be_fitted(true, measured, std, reason):
+    fit = fit_depth_correction(true, measured, std_m=std)
+    assert isinstance(fit, NoDepthFit) and not fit and reason in fit.reason
+
+
+def test_fit_bad_arguments_raise():
+    with pytest.raises(ValueError):
+        fit_depth_correction([1, 2], [1, 2, 3])
+    with pytest.raises(ValueError):
+        fit_depth_correction([1, 2, 3], [1, 2, 3], degree=0)
+    with pytest.raises(ValueError):
+        fit_depth_correction([1, 2, 3], [1, 2, 3], std_m=[1, 2])
+
+
+def test_wall_statistics_uses_the_centre_and_the_valid_range():
+    rng = np.random.default_rng(2)
+    frames = rng.normal(2.0, 0.01, (5, 48, 64)).astype(np.float32)
+    frames[:, :, :8] = 9.0  # outside the central region and out of range
+    frames[0, 20, 30] = 0.0  # a hole
+    stats = wall_statistics(frames, roi_fraction=0.5)
+    assert stats and stats.valid_pixels == 5 * 24 * 32 - 1
+    assert stats.mean_m == pytest.approx(2.0, abs=1e-3)
+    assert stats.std_m == pytest.approx(0.01, rel=0.1)
+    assert not wall_statistics(np.zeros((4, 4)))
+    with pytest.raises(ValueError):
+        wall_statistics(np.zeros(4))
+    with pytest.raises(ValueError):
+        wall_statistics(np.zeros((4, 4)), roi_fraction=0)

@@ -1,0 +1,40 @@
+"""Timing helpers shared by the benchmarks: repeat a call, report median and p95 in milliseconds."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Timing:
+    name: str
+    median_ms: float
+    p95_ms: float
+    runs: int
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "median_ms": self.median_ms, "p95_ms": self.p95_ms, "runs": self.runs}
+
+
+def time_calls(name: str, fn, *, runs: int = 50, warmup: int = 3) -> Timing:
+    """Call ``fn()`` ``warmup`` then ``runs`` times; wall-clock per call."""
+    for _ in range(warmup):
+        fn()
+    samples = np.empty(runs)
+    for i in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        samples[i] = time.perf_counter() - t0
+    return Timing(name, float(np.median(samples) * 1e3), float(np.percentile(samples, 95) * 1e3), runs)
+
+
+def compare(ours: Timing, baseline: Timing) -> dict:
+    """Print ours against the baseline measured in the same run; return a JSON-able dict."""
+    ratio = baseline.median_ms / ours.median_ms if ours.median_ms > 0 else float("inf")
+    print(f"  {ours.name:<34} median {ours.median_ms:9.3f} ms   p95 {ours.p95_ms:9.3f} ms")
+    print(f"  {baseline.name:<34} median {baseline.median_ms:9.3f} ms   p95 {baseline.p95_ms:9.3f} ms")
+    print(f"  speed-up (baseline / ours, medians): {ratio:.1f}x")
+    return {"ours": ours.as_dict(), "baseline": baseline.as_dict(), "speedup": ratio}

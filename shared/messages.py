@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import enum
 import math
+import numbers
 from dataclasses import dataclass, fields
 
 __all__ = [
@@ -105,11 +106,9 @@ def _check_vector(obj, name: str, length: int) -> None:
         _fail(obj, name, f"must have {length} components, got {len(value)}")
     out = []
     for i, component in enumerate(value):
-        if isinstance(component, bool) or not isinstance(component, (int, float)):
-            try:  # numpy scalars
-                component = float(component)
-            except (TypeError, ValueError):
-                _fail(obj, name, f"component {i} must be a number, got {type(component).__name__}")
+        # numbers.Real admits numpy's numeric scalars but not str ("1") or bool, which float() would accept.
+        if isinstance(component, bool) or not isinstance(component, numbers.Real):
+            _fail(obj, name, f"component {i} must be a number, got {type(component).__name__}")
         if not math.isfinite(component):
             _fail(obj, name, f"component {i} must be finite, got {component}")
         out.append(float(component))

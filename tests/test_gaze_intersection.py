@@ -135,6 +135,10 @@ def test_a_corner_is_not_a_plane():
     result = intersect_gaze_with_depth(ray_towards([0.0, 0.0, 2.0]), depth, CAMERA,
                                        IntersectionParams(mode="cylinder", radius_m=0.05))
     assert not result and "not a plane" in result.reason
+    lenient = intersect_gaze_with_depth(ray_towards([0.0, 0.0, 2.0]), depth, CAMERA,
+                                        IntersectionParams(mode="cylinder", radius_m=0.05, require_plane=False))
+    assert lenient and not lenient.planar and "not a plane" in lenient.not_planar_reason
+    assert np.linalg.norm(lenient.point_m - (0.0, 0.0, 2.0)) < 0.02  # the edge itself
     noisy = np.where(depth > 0, depth + np.random.default_rng(2).normal(size=depth.shape) * depth_std_m(depth), 0)
     result = intersect_gaze_with_depth(ray_towards([0.0, 0.0, 2.0]), noisy.astype(np.float32), CAMERA)
     assert not result and "not a plane" in result.reason

@@ -69,6 +69,7 @@ class IntersectionParams:
     curvature_floor_m: float = 0.003  #: RMS of the quadratic part of the residuals above which it is not a plane
     min_spread_ratio: float = 0.2  #: sqrt(λ1/λ2): reject line-like point sets
     normal_fit: str = "depth"  #: "depth" (errors along the viewing rays) or "pca" (thesis)
+    require_plane: bool = True  #: False: report non-planar surfaces too (closest-marker mode needs only the point)
 
     def __post_init__(self):
         if self.mode not in ("cone", "cylinder"):
@@ -106,6 +107,8 @@ class Intersection:
     residual_rms_m: float  #: RMS residual of the points' depth to the fitted plane
     expected_noise_m: float  #: depth noise at that range (thesis Table 1)
     radius_m: float  #: acceptance radius used at that range
+    planar: bool = True  #: False only when IntersectionParams.require_plane is False
+    not_planar_reason: str = ""
     points_m: np.ndarray = field(repr=False, default=None)  #: (N, 3) the surface points
 
     def __bool__(self) -> bool:
@@ -257,26 +260,23 @@ def _select_and_fit(ray: GazeRay, points: np.ndarray, params: IntersectionParams
             normal, depth_residual = refined
     if normal @ (ray.origin_m - centroid) < 0:  # face the viewer (thesis: negative camera-z component)
         normal = -normal
-    denominator = normal @ ray.direction
-    if abs(denominator) < np.cos(np.radians(85.0)):
-        return NoIntersection("gaze ray grazes the surface (more than 85° from its normal)", len(surface))
-    range_m = float(normal @ (centroid - ray.origin_m) / denominator)
     if depth_residual is None:  # PCA: perpendicular residual, seen along the rays it is at least as large
         depth_residual = float(np.sqrt(max(eigenvalues[0], 0.0)))
     expected = float(depth_std_m(centroid[2]))
-    tolerance = params.planarity_k * expected + params.planarity_floor_m
-    if depth_residual > tolerance:
-        return NoIntersection(f"not a plane: residual {depth_residual * 1000:.1f} mm > {tolerance * 1000:.1f} mm "
-                              f"allowed at {centroid[2]:.2f} m", len(surface))
-    if np.sqrt(max(eigenvalues[1], 0.0) / max(eigenvalues[2], 1e-18)) < params.min_spread_ratio:
-        return NoIntersection("surface points lie along a line, the plane is undetermined", len(surface))
-    curvature = _curvature_rms(surface_points, centroid, eigenvectors, normal)
-    # Pure noise leaves a quadratic fit of ~σ·sqrt(6/N); demand three times that, and a physical floor.
-    curvature_limit = max(params.curvature_floor_m, 3.0 * expected * np.sqrt(6.0 / len(surface)))
-    if curvature > curvature_limit:
-        return NoIntersection(f"not a plane: the surface bends by {curvature * 1000:.1f} mm RMS "
-                              f"(> {curvature_limit * 1000:.1f} mm) around the gaze point — an edge or a corner?",
-                              len(surface))
+    problem = _planarity_problem(surface_points, centroid, eigenvalues, eigenvectors, normal, ray,
+                                 depth_residual, expected, params)
+    if problem and params.require_plane:
+        return NoIntersection(problem, len(surface))
+    if problem:
+        # Not a plane, but still *where* the user looks (closest-marker mode needs only the point):
+        # the median range of the surface points nearest the ray's axis.
+        rel = surface_points - ray.origin_m
+        s_surface = rel @ ray.direction
+        lateral = np.linalg.norm(rel - s_surface[:, None] * ray.direction, axis=1)
+        core = lateral <= 0.5 * params.radius_at(s_surface)
+        range_m = float(np.median(s_surface[core] if np.count_nonzero(core) >= 3 else s_surface))
+    else:
+        range_m = float(normal @ (centroid - ray.origin_m) / (normal @ ray.direction))
     return Intersection(
         point_m=ray.point_at(range_m),
         normal=normal,
@@ -286,8 +286,30 @@ def _select_and_fit(ray: GazeRay, points: np.ndarray, params: IntersectionParams
         residual_rms_m=depth_residual,
         expected_noise_m=expected,
         radius_m=float(params.radius_at(range_m)),
+        planar=not problem,
+        not_planar_reason=problem,
         points_m=surface_points,
     )
+
+
+def _planarity_problem(points, centroid, eigenvalues, eigenvectors, normal, ray, depth_residual, expected,
+                       params: IntersectionParams) -> str:
+    """Why the surface points are not a usable plane, or "" when they are."""
+    if abs(normal @ ray.direction) < np.cos(np.radians(85.0)):
+        return "gaze ray grazes the surface (more than 85° from its normal)"
+    tolerance = params.planarity_k * expected + params.planarity_floor_m
+    if depth_residual > tolerance:
+        return (f"not a plane: residual {depth_residual * 1000:.1f} mm > {tolerance * 1000:.1f} mm "
+                f"allowed at {centroid[2]:.2f} m")
+    if np.sqrt(max(eigenvalues[1], 0.0) / max(eigenvalues[2], 1e-18)) < params.min_spread_ratio:
+        return "surface points lie along a line, the plane is undetermined"
+    curvature = _curvature_rms(points, centroid, eigenvectors, normal)
+    # Pure noise leaves a quadratic fit of ~σ·sqrt(6/N); demand three times that, and a physical floor.
+    curvature_limit = max(params.curvature_floor_m, 3.0 * expected * np.sqrt(6.0 / len(points)))
+    if curvature > curvature_limit:
+        return (f"not a plane: the surface bends by {curvature * 1000:.1f} mm RMS "
+                f"(> {curvature_limit * 1000:.1f} mm) around the gaze point — an edge or a corner?")
+    return ""
 
 
 def intersect_gaze_with_depth(ray: GazeRay, depth_m, intrinsics: CameraIntrinsics,

@@ -1,0 +1,316 @@
+"""Per-user blink profile: the JSON file the plugin loads, and fitting it from a cued recording.
+
+The thesis (end of §4.3): "these parameters are user-specific … for each new user a new blink detection profile
+must be calibrated", with an experiment in which the user blinks once, or twice, on a beep every 5 s.
+:func:`fit_blink_profile` does that calibration from eye-openness samples and the cue times.
+
+File format (``docs/eye_events.md``)::
+
+    {"format": "gaze-robot-blink-profile", "version": 1, "user": "…", "fitted_from": "…",
+     "openness": {OpennessParams fields}, "blink": {BlinkParams fields},
+     "fixation": {FixationParams fields}, "gate": {GateParams fields}}
+
+Every section and field is optional (missing = the thesis default); unknown keys are errors, so a typo cannot be
+silently ignored.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+from pupil_plugin.core.blink_detector import Blink, BlinkDetector, BlinkParams
+from pupil_plugin.core.command_gate import GateParams
+from pupil_plugin.core.eye_openness import OpennessParams, OpennessSample, refilter_openness
+from pupil_plugin.core.fixation_detector import FixationParams
+
+__all__ = [
+    "PROFILE_FORMAT",
+    "PROFILE_VERSION",
+    "ProfileError",
+    "BlinkProfile",
+    "profile_to_dict",
+    "profile_from_dict",
+    "save_blink_profile",
+    "load_blink_profile",
+    "Cue",
+    "CUE_KINDS",
+    "cues_from_annotations",
+    "cues_from_notifications",
+    "CueResult",
+    "ProfileFit",
+    "NoProfileFit",
+    "fit_blink_profile",
+]
+
+PROFILE_FORMAT = "gaze-robot-blink-profile"
+PROFILE_VERSION = 1
+CUE_KINDS = {"blink": 1, "double_blink": 2}  #: cue kind -> number of blinks asked for
+_SECTIONS = {"openness": OpennessParams, "blink": BlinkParams, "fixation": FixationParams, "gate": GateParams}
+
+
+class ProfileError(ValueError):
+    """A blink profile file or dict is not valid; the message names the bad part."""
+
+
+@dataclass(frozen=True)
+class BlinkProfile:
+    """Every eye-event parameter for one user."""
+
+    openness: OpennessParams = field(default_factory=OpennessParams)
+    blink: BlinkParams = field(default_factory=BlinkParams)
+    fixation: FixationParams = field(default_factory=FixationParams)
+    gate: GateParams = field(default_factory=GateParams)
+    user: str = ""
+    fitted_from: str = ""
+
+
+def profile_to_dict(profile: BlinkProfile) -> dict:
+    out = {"format": PROFILE_FORMAT, "version": PROFILE_VERSION, "user": profile.user,
+           "fitted_from": profile.fitted_from}
+    for name in _SECTIONS:
+        out[name] = asdict(getattr(profile, name))
+    return out
+
+
+def profile_from_dict(data: Mapping) -> BlinkProfile:
+    """Strictly parse a profile dict; raises :class:`ProfileError`."""
+    if not isinstance(data, Mapping):
+        raise ProfileError(f"a blink profile must be a JSON object, got {type(data).__name__}")
+    if data.get("format", PROFILE_FORMAT) != PROFILE_FORMAT:
+        raise ProfileError(f"'format' must be {PROFILE_FORMAT!r}, got {data.get('format')!r}")
+    version = data.get("version", PROFILE_VERSION)
+    if version != PROFILE_VERSION or isinstance(version, bool):
+        raise ProfileError(f"unsupported blink profile version {version!r} (this software reads {PROFILE_VERSION})")
+    unknown = set(data) - {"format", "version", "user", "fitted_from", *_SECTIONS}
+    if unknown:
+        raise ProfileError(f"unknown blink profile keys: {sorted(unknown)}")
+    kwargs = {}
+    for key in ("user", "fitted_from"):
+        value = data.get(key, "")
+        if not isinstance(value, str):
+            raise ProfileError(f"{key!r} must be a string, got {value!r}")
+        kwargs[key] = value
+    for name, cls in _SECTIONS.items():
+        section = data.get(name, {})
+        if not isinstance(section, Mapping):
+            raise ProfileError(f"section {name!r} must be an object, got {type(section).__name__}")
+        allowed = {f.name for f in fields(cls)}
+        unknown = set(section) - allowed
+        if unknown:
+            raise ProfileError(f"unknown keys in section {name!r}: {sorted(unknown)} (allowed: {sorted(allowed)})")
+        try:
+            kwargs[name] = cls(**section)
+        except (TypeError, ValueError) as exc:
+            raise ProfileError(f"section {name!r}: {exc}") from exc
+    return BlinkProfile(**kwargs)
+
+
+def save_blink_profile(profile: BlinkProfile, path) -> Path:
+    path = Path(path)
+    path.write_text(json.dumps(profile_to_dict(profile), indent=2) + "\n", encoding="utf-8")
+    return path
+
+
+def load_blink_profile(path) -> BlinkProfile:
+    """Read a profile file; raises :class:`ProfileError` (unreadable, not JSON, invalid) naming the file."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ProfileError(f"cannot read blink profile {path}: {exc}") from exc
+    try:
+        return profile_from_dict(data)
+    except ProfileError as exc:
+        raise ProfileError(f"{path}: {exc}") from exc
+
+
+# --- cues -------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Cue:
+    """A prompt to blink: ``kind`` "blink" (once) or "double_blink", at ``t_pupil_s``."""
+
+    t_pupil_s: float
+    kind: str
+
+    def __post_init__(self):
+        if self.kind not in CUE_KINDS:
+            raise ValueError(f"cue kind must be one of {sorted(CUE_KINDS)}, got {self.kind!r}")
+        if not math.isfinite(self.t_pupil_s):
+            raise ValueError(f"cue time must be finite, got {self.t_pupil_s!r}")
+
+
+def _cue_time(datum: Mapping) -> float | None:
+    t = datum.get("timestamp")
+    return float(t) if isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t) else None
+
+
+def cues_from_annotations(annotations: Iterable[Mapping], *, labels: Mapping[str, str] | None = None) -> list[Cue]:
+    """Cues from Pupil annotation datums (``annotation.pldata``: ``label``, ``timestamp``).
+
+    ``labels`` maps annotation labels to cue kinds; default ``{"blink": "blink", "double_blink": "double_blink"}``.
+    Other labels and unreadable datums are skipped.
+    """
+    labels = dict(labels) if labels is not None else {kind: kind for kind in CUE_KINDS}
+    cues = []
+    for datum in annotations:
+        if not isinstance(datum, Mapping):
+            continue
+        kind, t = labels.get(datum.get("label")), _cue_time(datum)
+        if kind is not None and t is not None:
+            cues.append(Cue(t, kind))
+    return sorted(cues, key=lambda c: c.t_pupil_s)
+
+
+def cues_from_notifications(notifications: Iterable[Mapping], *, subject: str = "gazerobot.blink_cue") -> list[Cue]:
+    """Cues from recorded notifications (``notify.pldata``): ``subject`` with ``kind`` and ``timestamp``."""
+    cues = []
+    for datum in notifications:
+        if not isinstance(datum, Mapping) or datum.get("subject") != subject:
+            continue
+        kind, t = datum.get("kind"), _cue_time(datum)
+        if kind in CUE_KINDS and t is not None:
+            cues.append(Cue(t, kind))
+    return sorted(cues, key=lambda c: c.t_pupil_s)
+
+
+# --- fitting ----------------------------------------------------------------------------------------------------
+
+#: Blink timing used while searching the threshold: anything a person could produce on cue.
+_SEARCH_BLINK = BlinkParams(minimum_blink_duration_s=0.02, maximum_blink_duration_s=1.0,
+                            minimum_double_blink_wait_s=0.0, maximum_double_blink_wait_s=1.5)
+_RESPONSE_CLUSTER_S = 1.2  # blinks of one response start within this of the first one
+
+
+@dataclass(frozen=True)
+class CueResult:
+    """How the user answered one cue at the fitted threshold."""
+
+    cue: Cue
+    blinks: tuple[Blink, ...]
+    correct: bool
+
+
+@dataclass(frozen=True)
+class ProfileFit:
+    """A fitted profile (truthy) with the evidence: per-cue results and the threshold search."""
+
+    profile: BlinkProfile
+    cue_results: tuple[CueResult, ...]
+    thresholds: np.ndarray
+    scores: np.ndarray
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return True
+
+    @property
+    def fraction_correct(self) -> float:
+        return sum(r.correct for r in self.cue_results) / len(self.cue_results)
+
+
+@dataclass(frozen=True)
+class NoProfileFit:
+    """Fitting failed (falsy), with the reason."""
+
+    reason: str
+
+    def __bool__(self) -> bool:
+        return False
+
+
+def _responses(samples: Sequence[OpennessSample], cues: Sequence[Cue], threshold: float, openness: OpennessParams,
+               window: tuple[float, float]) -> list[CueResult]:
+    detector = BlinkDetector(_SEARCH_BLINK)
+    blinks = [e for s in refilter_openness(samples, replace(openness, shade_threshold=threshold))
+              for e in detector.update(s) if isinstance(e, Blink)]
+    onsets = np.array([b.onset_s for b in blinks])
+    results = []
+    for cue in cues:
+        lo, hi = np.searchsorted(onsets, [cue.t_pupil_s + window[0], cue.t_pupil_s + window[1]])
+        in_window = blinks[lo:hi]
+        response = tuple(b for b in in_window if b.onset_s - in_window[0].onset_s <= _RESPONSE_CLUSTER_S)
+        results.append(CueResult(cue, response, len(response) == CUE_KINDS[cue.kind]))
+    return results
+
+
+def fit_blink_profile(samples: Sequence[OpennessSample], cues: Sequence[Cue], *,
+                      base: BlinkProfile = BlinkProfile(), response_window_s: tuple[float, float] = (0.1, 2.0),
+                      min_cues: int = 4, min_fraction_correct: float = 0.8, n_thresholds: int = 40,
+                      user: str = "", fitted_from: str = "") -> ProfileFit | NoProfileFit:
+    """Fit ``shade_threshold`` and the blink timing windows from a recording with cued blinks.
+
+    The threshold is searched on a grid between the open-eye closure level and the smallest cue-response peak:
+    each candidate is scored by how many cues got exactly the asked number of blinks (1 or 2) in
+    ``response_window_s`` after the cue, and the middle of the widest best-scoring run of thresholds wins (the
+    largest margin on both sides). The timing windows are then set around the durations and gaps the user
+    produced on the correctly answered cues, with margins: ``[0.5·min, 1.3·max + 30 ms]`` for durations and
+    ``[0.5·min, 1.3·max + 50 ms]`` for the wait between the two blinks of a double blink (kept from ``base``
+    when there are fewer than 3 answered double cues). Other parameters come from ``base``.
+
+    Parameters
+    ----------
+    samples : sequence of OpennessSample
+        One or both eyes, any order (sorted here); their ``closure_raw`` is refiltered with each candidate.
+    cues : sequence of Cue
+    """
+    samples = sorted(samples, key=lambda s: s.t_pupil_s)
+    cues = sorted(cues, key=lambda c: c.t_pupil_s)
+    if len(cues) < min_cues:
+        return NoProfileFit(f"{len(cues)} cues, need at least {min_cues}")
+    if len(samples) < 10:
+        return NoProfileFit(f"{len(samples)} eye-openness samples, need a recording with eye video")
+    lo_win, hi_win = response_window_s
+    t = np.array([s.t_pupil_s for s in samples])
+    raw = np.array([s.closure_raw for s in samples])
+    peaks = []
+    for cue in cues:
+        in_window = (t >= cue.t_pupil_s + lo_win) & (t <= cue.t_pupil_s + hi_win)
+        if np.any(in_window):
+            peaks.append(raw[in_window].max())
+    if not peaks:
+        return NoProfileFit("no eye-openness samples after any cue: do the cue times match the eye video's clock?")
+    open_level = float(np.median(raw))
+    top = float(np.percentile(peaks, 10))
+    if top - open_level < 0.05:
+        return NoProfileFit(f"the eye barely changes after the cues (closure {top:.3f} vs open {open_level:.3f}): "
+                            "no blink visible in the eye video?")
+    thresholds = np.linspace(open_level + 0.1 * (top - open_level), open_level + 0.9 * (top - open_level),
+                             n_thresholds)
+    scores = np.array([sum(r.correct for r in _responses(samples, cues, th, base.openness, response_window_s))
+                       for th in thresholds])
+    best = scores.max()
+    if best < min_fraction_correct * len(cues):
+        return NoProfileFit(f"at best {best} of {len(cues)} cues answered with the right number of blinks "
+                            f"(need {min_fraction_correct:.0%})")
+    runs, start = [], None
+    for i, is_best in enumerate(np.append(scores == best, False)):
+        if is_best and start is None:
+            start = i
+        elif not is_best and start is not None:
+            runs.append((start, i - 1))
+            start = None
+    first, last = max(runs, key=lambda r: r[1] - r[0])
+    threshold = float(0.5 * (thresholds[first] + thresholds[last]))
+    results = _responses(samples, cues, threshold, base.openness, response_window_s)
+    correct = [r for r in results if r.correct]
+    durations = np.array([b.duration_s for r in correct for b in r.blinks])
+    gaps = np.array([r.blinks[1].onset_s - r.blinks[0].offset_s for r in correct if len(r.blinks) == 2])
+    blink = replace(base.blink, minimum_blink_duration_s=max(0.02, 0.5 * durations.min()),
+                    maximum_blink_duration_s=1.3 * durations.max() + 0.03)
+    reason = ""
+    if len(gaps) >= 3:
+        blink = replace(blink, minimum_double_blink_wait_s=0.5 * gaps.min(),
+                        maximum_double_blink_wait_s=1.3 * gaps.max() + 0.05)
+    else:
+        reason = f"double-blink wait kept from the base profile ({len(gaps)} answered double cues, need 3)"
+    profile = replace(base, openness=replace(base.openness, shade_threshold=threshold), blink=blink,
+                      user=user or base.user, fitted_from=fitted_from or base.fitted_from)
+    return ProfileFit(profile, tuple(results), thresholds, scores, reason)

@@ -1,0 +1,235 @@
+"""Fixation from gaze ``norm_pos``: the thesis's confidence-weighted dispersion (Eq. 4.3–4.4) and an angular variant.
+
+Eq. 4.3 as printed divides by ``Σ_{i=0}^N C_i`` and subtracts ``ū_i``; we read it as the weighted standard deviation
+it describes: ``σ_u = sqrt(Σ C_i (u_i - ū)² / Σ C_i)`` with the *weighted* mean ``ū = Σ C_i u_i / Σ C_i`` over the
+same N samples, likewise ``σ_v``, and ``dispersion = sqrt(σ_u² + σ_v²)`` (Eq. 4.4) in normalised image units.
+
+The angular variant follows Pupil's own online detector (``fixation_detector.py``): ``norm_pos`` (origin bottom-left)
+→ pixel → viewing ray through the world camera's intrinsics (distortion removed) → the largest angle between any two
+rays of the window, in degrees.
+
+Samples below ``min_confidence`` are left out of both (as Pupil does at 0.6): during a blink the 2D position is
+garbage at a confidence that is low but not zero, and weighting alone lets it through. The window must hold at
+least ``min_confident_fraction`` of confident samples, otherwise the gaze is "not fixating: too few confident
+samples".
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from pupil_plugin.core.camera import CameraIntrinsics
+from pupil_plugin.core.eye_openness import check_param
+
+__all__ = [
+    "FixationParams",
+    "GazePoint",
+    "FixationState",
+    "FixationDetector",
+    "weighted_dispersion",
+    "weighted_centroid",
+    "rays_from_norm_pos",
+    "max_pairwise_angle_deg",
+]
+
+
+@dataclass(frozen=True)
+class FixationParams:
+    """Fixation parameters; the first two are the thesis's Table 6 (§5.1 used ``dispersion_threshold = 0.03``).
+
+    Parameters
+    ----------
+    minimum_fixation_duration_s : float
+        Length of the window the dispersion is computed over; a fixation lasts at least this long.
+    dispersion_threshold : float
+        Eq. 4.4 dispersion (normalised units) at or below which the gaze is fixating.
+    method : {"weighted_2d", "angular"}
+        Which dispersion decides ``is_fixating``; "angular" needs the world intrinsics.
+    max_dispersion_deg : float
+        Threshold of the angular variant (Pupil's online default 3°).
+    min_confidence : float
+        Gaze samples below this confidence are ignored.
+    min_confident_fraction : float
+        Fraction of the window's samples that must be confident.
+    """
+
+    minimum_fixation_duration_s: float = 1.0
+    dispersion_threshold: float = 0.07
+    method: str = "weighted_2d"
+    max_dispersion_deg: float = 3.0
+    min_confidence: float = 0.6
+    min_confident_fraction: float = 0.5
+
+    def __post_init__(self):
+        for name in ("minimum_fixation_duration_s", "dispersion_threshold", "max_dispersion_deg"):
+            check_param(self, name, low=0.0, low_open=True)
+        for name in ("min_confidence", "min_confident_fraction"):
+            check_param(self, name, low=0.0, high=1.0)
+        if self.method not in ("weighted_2d", "angular"):
+            raise ValueError(f"method must be 'weighted_2d' or 'angular', got {self.method!r}")
+
+
+@dataclass(frozen=True)
+class GazePoint:
+    """The part of a gaze datum the fixation detector needs: time, ``norm_pos`` (bottom-left origin), confidence."""
+
+    t_pupil_s: float
+    norm_pos: tuple[float, float]
+    confidence: float
+
+
+def _weights_and_points(norm_pos, confidence) -> tuple[np.ndarray, np.ndarray]:
+    points = np.asarray(norm_pos, dtype=np.float64)
+    weights = np.asarray(confidence, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(f"norm_pos must have shape (N, 2), got {points.shape}")
+    if weights.shape != (len(points),):
+        raise ValueError(f"confidence must have shape ({len(points)},), got {weights.shape}")
+    if not (np.all(np.isfinite(points)) and np.all(np.isfinite(weights))):
+        raise ValueError("norm_pos and confidence must be finite")
+    if np.any(weights < 0):
+        raise ValueError("confidence must be >= 0")
+    return points, weights
+
+
+def weighted_centroid(norm_pos, confidence) -> np.ndarray:
+    """Confidence-weighted mean ``(ū, v̄)`` of ``norm_pos`` (N, 2); NaNs when the weights sum to 0."""
+    points, weights = _weights_and_points(norm_pos, confidence)
+    total = weights.sum()
+    if total <= 0:
+        return np.full(2, np.nan)
+    return weights @ points / total
+
+
+def weighted_dispersion(norm_pos, confidence) -> float:
+    """Eq. 4.3–4.4: norm of the confidence-weighted standard deviations of u and v.
+
+    Parameters
+    ----------
+    norm_pos : (N, 2) float
+        Gaze positions in normalised image units.
+    confidence : (N,) float
+        Weights ``C_i`` ≥ 0.
+
+    Returns
+    -------
+    float
+        Dispersion in normalised units; NaN for no samples or zero total weight.
+    """
+    points, weights = _weights_and_points(norm_pos, confidence)
+    total = weights.sum()
+    if total <= 0:
+        return math.nan
+    mean = weights @ points / total
+    variance = weights @ ((points - mean) ** 2) / total  # (2,): σ_u², σ_v²
+    return float(math.sqrt(max(variance.sum(), 0.0)))
+
+
+def rays_from_norm_pos(norm_pos, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """Unit viewing rays (N, 3) in the world-camera frame for ``norm_pos`` (N, 2) with a bottom-left origin."""
+    points = np.asarray(norm_pos, dtype=np.float64).reshape(-1, 2)
+    pixels = np.column_stack([points[:, 0] * intrinsics.width, (1.0 - points[:, 1]) * intrinsics.height])
+    rays = intrinsics.rays(pixels, distorted=True)
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def max_pairwise_angle_deg(directions) -> float:
+    """Largest angle (degrees) between any two of the directions (N, 3); 0 for fewer than two."""
+    d = np.asarray(directions, dtype=np.float64)
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise ValueError(f"directions must have shape (N, 3), got {d.shape}")
+    if len(d) < 2:
+        return 0.0
+    unit = d / np.linalg.norm(d, axis=1, keepdims=True)
+    min_cos = float(np.min(unit @ unit.T))
+    return math.degrees(math.acos(min(1.0, max(-1.0, min_cos))))
+
+
+@dataclass(frozen=True)
+class FixationState:
+    """Fixation status after one gaze sample.
+
+    ``dispersion`` is Eq. 4.4 (normalised units), ``dispersion_deg`` the angular variant (NaN without intrinsics),
+    ``centroid_norm_pos`` the weighted mean gaze of the window. ``reason`` says why the gaze is not fixating
+    (empty when it is). Truthy when fixating.
+    """
+
+    t_pupil_s: float
+    is_fixating: bool
+    dispersion: float
+    dispersion_deg: float
+    centroid_norm_pos: tuple[float, float]
+    window_s: float
+    n_confident: int
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.is_fixating
+
+
+class FixationDetector:
+    """Streaming fixation over the last ``minimum_fixation_duration_s``: ``update(GazePoint) -> FixationState``.
+
+    Parameters
+    ----------
+    params : FixationParams
+    intrinsics : CameraIntrinsics, optional
+        World camera intrinsics, for the angular dispersion (required when ``params.method == "angular"``).
+    """
+
+    def __init__(self, params: FixationParams = FixationParams(), *, intrinsics: CameraIntrinsics | None = None):
+        if params.method == "angular" and intrinsics is None:
+            raise ValueError("the angular fixation method needs the world camera intrinsics")
+        self.params = params
+        self.intrinsics = intrinsics
+        self._window: deque[GazePoint] = deque()
+
+    def reset(self) -> None:
+        self._window.clear()
+
+    def update(self, point: GazePoint) -> FixationState:
+        if not isinstance(point, GazePoint):
+            raise ValueError(f"FixationDetector.update needs a GazePoint, got {type(point).__name__}")
+        window = self._window
+        if window and point.t_pupil_s < window[-1].t_pupil_s:
+            window.clear()  # clock reset
+        window.append(point)
+        horizon = point.t_pupil_s - self.params.minimum_fixation_duration_s
+        # Keep one sample at or before the horizon so that a full window can be told from a short one.
+        while len(window) > 1 and window[1].t_pupil_s <= horizon:
+            window.popleft()
+        return self._state(point.t_pupil_s)
+
+    def _state(self, t: float) -> FixationState:
+        p = self.params
+        span = t - self._window[0].t_pupil_s
+        confident = [g for g in self._window if g.confidence >= p.min_confidence]
+        n = len(confident)
+        nan2 = (math.nan, math.nan)
+        if n == 0:
+            return FixationState(t, False, 0.0, math.nan, nan2, span, 0, "no confident gaze samples")
+        points = np.array([g.norm_pos for g in confident])
+        weights = np.array([g.confidence for g in confident])
+        dispersion = weighted_dispersion(points, weights)
+        centroid = tuple(float(c) for c in weighted_centroid(points, weights))
+        angle = math.nan
+        if self.intrinsics is not None:
+            angle = max_pairwise_angle_deg(rays_from_norm_pos(points, self.intrinsics))
+
+        def state(fixating: bool, reason: str = "") -> FixationState:
+            return FixationState(t, fixating, dispersion, angle, centroid, span, n, reason)
+
+        if span < p.minimum_fixation_duration_s:
+            return state(False, f"window of {span:.2f} s is shorter than {p.minimum_fixation_duration_s:.2f} s")
+        if n < p.min_confident_fraction * len(self._window):
+            return state(False, f"too few confident gaze samples ({n} of {len(self._window)})")
+        if p.method == "angular":
+            if angle > p.max_dispersion_deg:
+                return state(False, f"dispersion {angle:.2f} deg > {p.max_dispersion_deg:.2f} deg")
+        elif dispersion > p.dispersion_threshold:
+            return state(False, f"dispersion {dispersion:.3f} > {p.dispersion_threshold:.3f}")
+        return state(True)

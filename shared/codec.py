@@ -29,6 +29,9 @@ __all__ = [
     "SUPPORTED_VERSIONS",
     "DEFAULT_MAX_BYTES",
     "ENVELOPE_KEYS",
+    "UNPACK_LIMITS",
+    "MAX_REASON_CHARS",
+    "MAX_FIELD_CHARS",
     "DecodeError",
     "FieldSpec",
     "SCHEMAS",
@@ -46,11 +49,14 @@ SUPPORTED_VERSIONS = frozenset({WIRE_VERSION})
 DEFAULT_MAX_BYTES = 16 * 1024
 
 ENVELOPE_KEYS = ("type", "v", "body")
+#: ``DecodeError.reason`` and ``.field`` never exceed these lengths (characters).
+MAX_REASON_CHARS = 512
+MAX_FIELD_CHARS = 128
 
 # Container limits handed to msgpack so it refuses oversize items while parsing, before allocating them.
 # Strings: 1024 characters of at most 4 UTF-8 bytes (the longest text a message allows). Arrays: the longest
 # vector is a quaternion. Maps: the largest body has 14 fields. No binary or extension types exist.
-_UNPACK_LIMITS = dict(
+UNPACK_LIMITS = dict(
     max_str_len=4 * 1024,
     max_bin_len=0,
     max_array_len=8,
@@ -68,22 +74,28 @@ class DecodeError(ValueError):
         What was wrong: an envelope key (``"type"``, ``"v"``, ``"body"``), a body field name, or ``None``
         when the payload as a whole is at fault (too large, not msgpack, not a map).
     reason : str
-        Why, in words a log reader understands.
+        Why, in words a log reader understands; at most ``MAX_REASON_CHARS`` characters (a name longer than
+        ``MAX_FIELD_CHARS`` in ``field`` is cut the same way).
     message_type : str or None
         The envelope's ``type`` when it was readable and known.
     """
 
     def __init__(self, reason: str, *, field: str | None = None, message_type: str | None = None):
-        self.field = field
-        self.reason = reason
+        # Bounded so that a refusal can always quote them (GoalRefusal.reason holds at most 1024 characters).
+        self.field = None if field is None else _shorten(field, MAX_FIELD_CHARS)
+        self.reason = _shorten(reason, MAX_REASON_CHARS)
         self.message_type = message_type
-        if field is None:
+        if self.field is None:
             where = "payload"
-        elif message_type is not None and field not in ENVELOPE_KEYS:
-            where = f"{message_type}.{field}"
+        elif message_type is not None and self.field not in ENVELOPE_KEYS:
+            where = f"{message_type}.{self.field}"
         else:
-            where = field
-        super().__init__(f"{where}: {reason}")
+            where = self.field
+        super().__init__(f"{where}: {self.reason}")
+
+
+def _shorten(text: str, limit: int) -> str:
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 @dataclass(frozen=True)
@@ -286,10 +298,12 @@ def decode(data: bytes, *, expected: type | None = None, max_bytes: int = DEFAUL
     size = memoryview(data).nbytes
     if size > max_bytes:
         raise DecodeError(f"{size} bytes exceeds the limit of {max_bytes}")
+    if isinstance(data, memoryview):
+        data = data.tobytes()  # msgpack reads only contiguous single-byte buffers
 
     try:
         envelope = msgpack.unpackb(
-            data, raw=False, strict_map_key=True, object_pairs_hook=_unique_map, **_UNPACK_LIMITS
+            data, raw=False, strict_map_key=True, object_pairs_hook=_unique_map, **UNPACK_LIMITS
         )
     except _DuplicateKey as e:
         raise DecodeError(str(e)) from None

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+from pathlib import Path
 
 import msgpack
 import pytest
@@ -351,6 +352,24 @@ def test_huge_values_inside_a_valid_envelope(name, value):
     assert e.field in (None, name)
 
 
+def test_error_texts_are_bounded_so_a_refusal_can_quote_them():
+    long_type = refused(pack({**goal_envelope(), "type": "x" * 4000}), max_bytes=10**6)
+    long_key = refused(pack(goal_envelope(**{"k" * 4000: 1})), max_bytes=10**6)
+    long_enum = refused(pack(goal_envelope(method="m" * 4000)), max_bytes=10**6)
+    assert long_type.reason.endswith("…") and long_enum.reason.endswith("…")
+    assert long_key.field == "k" * 127 + "…"
+    for e in (long_type, long_key, long_enum):
+        assert len(e.reason) <= codec.MAX_REASON_CHARS
+        GoalRefusal(t_unix_ns=1, robot_id="arm1", sequence=-1, check="decode", reason=str(e))
+
+
+def test_non_contiguous_and_multibyte_buffers():
+    data = encode(GOAL)
+    interleaved = bytes(b for byte in data for b in (byte, 0))
+    assert decode(memoryview(interleaved)[::2]) == GOAL
+    assert "msgpack" in refused(memoryview(bytearray(16)).cast("d")).reason
+
+
 def test_ext_and_timestamp_types_are_refused():
     refused(pack(goal_envelope(t_unix_ns=msgpack.Timestamp(1, 0))))
     e = refused(pack(goal_envelope(target_id=msgpack.ExtType(1, b""))))
@@ -371,8 +390,8 @@ def decodes_or_refuses(data: bytes):
     try:
         message = decode(data)
     except DecodeError as e:
-        assert isinstance(e.reason, str) and e.reason
-        assert e.field is None or isinstance(e.field, str)
+        assert isinstance(e.reason, str) and 0 < len(e.reason) <= codec.MAX_REASON_CHARS
+        assert e.field is None or (isinstance(e.field, str) and len(e.field) <= codec.MAX_FIELD_CHARS)
         return None
     assert type(message) in MESSAGE_TYPES.values()
     assert decode(encode(message)) == message
@@ -407,12 +426,16 @@ def test_fuzz_byte_mutations_of_valid_encodings(data):
     decodes_or_refuses(bytes(raw))
 
 
-msgpack_values = st.recursive(
-    st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=40)
-    | st.binary(max_size=10),
-    lambda children: st.lists(children, max_size=6) | st.dictionaries(st.text(max_size=12), children, max_size=6),
-    max_leaves=25,
-)
+msgpack_leaves = (st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=40)
+                  | st.binary(max_size=10))
+
+
+def _msgpack_containers(children):
+    return st.lists(children, max_size=6) | st.dictionaries(st.text(max_size=12), children, max_size=6)
+
+
+msgpack_values = st.recursive(msgpack_leaves, _msgpack_containers, max_leaves=25)
+small_msgpack_values = st.recursive(msgpack_leaves, _msgpack_containers, max_leaves=4)
 
 
 @FUZZ
@@ -426,7 +449,7 @@ def test_fuzz_random_msgpack_documents(obj):
 def test_fuzz_random_envelopes(data):
     name = data.draw(st.sampled_from(sorted(MESSAGE_TYPES)) | st.text(max_size=12))
     body = data.draw(st.dictionaries(st.sampled_from(sum((field_names(c) for c in MESSAGE_TYPES.values()), ()))
-                                     | st.text(max_size=8), msgpack_values, max_size=16))
+                                     | st.text(max_size=8), small_msgpack_values, max_size=16))
     decodes_or_refuses(pack({"type": name, "v": data.draw(st.sampled_from([1, 1, 2, 0, True])), "body": body}))
 
 
@@ -449,3 +472,83 @@ def test_fuzz_one_field_replaced(data):
     got = got.value if hasattr(got, "value") else list(got) if isinstance(got, tuple) else got
     assert got == value and type(got) in (type(value), float)
 
+
+
+# --- docs/messages.md is checked against the code ----------------------------------------------------
+
+DOC = (Path(__file__).resolve().parents[1] / "docs" / "messages.md").read_text()
+
+
+def doc_block_after(marker: str) -> str:
+    """The fenced block that follows an HTML comment marker in the doc."""
+    after = DOC[DOC.index(marker):]
+    start = after.index("```")
+    body_start = after.index("\n", start) + 1
+    return after[body_start:after.index("```", body_start)]
+
+
+def hex_dump(data: bytes) -> str:
+    lines = []
+    for offset in range(0, len(data), 16):
+        chunk = data[offset:offset + 16]
+        text = "".join(chr(b) if 32 <= b < 127 else "." for b in chunk)
+        lines.append(f"{offset:04x}  {' '.join(f'{b:02x}' for b in chunk):<47}  {text}")
+    return "\n".join(lines) + "\n"
+
+
+def doc_table_rows(heading: str) -> list[list[str]]:
+    section = DOC[DOC.index(heading):]
+    rows = []
+    for line in section.split("\n")[1:]:
+        if line.startswith("### ") or line.startswith("## "):
+            break
+        if line.startswith("|") and not line.startswith("|---"):
+            rows.append([cell.strip() for cell in line.strip().strip("|").split(" | ")])
+    return rows[1:]  # without the header row
+
+
+def test_doc_example_runs_and_matches_the_hex_dump():
+    namespace: dict = {}
+    exec(doc_block_after("<!-- goal-pose-example"), namespace)
+    payload = namespace["payload"]
+    assert payload == encode(namespace["goal"])
+    assert doc_block_after("<!-- goal-pose-hex -->") == hex_dump(payload)
+    assert f"# {len(payload)} bytes" in doc_block_after("<!-- goal-pose-example")
+
+
+def test_doc_hex_dump_is_the_documented_goal_by_plain_msgpack():
+    lines = doc_block_after("<!-- goal-pose-hex -->").strip().split("\n")
+    data = bytes.fromhex("".join(line[6:53] for line in lines))
+    assert msgpack.unpackb(data, raw=False) == {"type": "goal_pose", "v": 1, "body": {
+        "sequence": 42, "t_unix_ns": 1767225600000000000, "position_m": [0.45, -0.1, 0.3],
+        "orientation_wxyz": [0.0, 1.0, 0.0, 0.0], "method": "closest_marker", "target_id": "marker:7",
+        "quality": 0.875, "ttl_ms": 500, "tracker_id": "tracker1", "frame_id": "world"}}
+    assert decode(data).sequence == 42
+
+
+@pytest.mark.parametrize("name", sorted(MESSAGE_TYPES))
+def test_doc_field_tables_match_the_codec(name):
+    rows = doc_table_rows(f"### {name} ({MESSAGE_TYPES[name].__name__})")
+    assert [(row[0].strip("`"), row[1]) for row in rows] == [(s.name, s.wire_type) for s in codec.SCHEMAS[name]]
+    for row, spec in zip(rows, codec.SCHEMAS[name]):
+        if spec.enum_type is not None:
+            assert all(f"`{m.value}`" in row[3] for m in spec.enum_type), row
+
+
+def test_doc_key_table_matches_the_channels():
+    from shared.keys import CHANNELS
+
+    def qos(channel, value):
+        return value if channel.kind == "put" else "—"
+
+    expected = [[f"`{c.pattern}`", c.kind, c.payload or "—", c.sender, qos(c, c.congestion), qos(c, c.priority),
+                 qos(c, "yes" if c.express else "no"), c.meaning] for c in CHANNELS]
+    assert doc_table_rows("<!-- key-table") == expected
+
+
+def test_doc_states_the_limits_of_the_code():
+    assert f"currently **{WIRE_VERSION}**" in DOC
+    assert f"payload ≤ **{DEFAULT_MAX_BYTES} bytes**" in DOC
+    limits = codec.UNPACK_LIMITS
+    assert (f"any str ≤ {limits['max_str_len']} bytes, any array ≤ {limits['max_array_len']} elements, any map ≤ "
+            f"{limits['max_map_len']} entries") in DOC

@@ -1,0 +1,24 @@
+"""Facts about the Jaco² firmware that both the arm client and the worker rely on (pure constants)."""
+
+from __future__ import annotations
+
+import math
+
+#: Cartesian speed limits the firmware accepts per point (``SendAdvanceTrajectory``); outside → refused.
+TRANSLATION_SPEED_RANGE_M_S = (0.04, 0.2)
+ORIENTATION_SPEED_RANGE_RAD_S = (0.16, 1.07)
+
+#: Finger positions: 0 fully open … ≈ 6800 fully closed (JACO² 3-finger hand; varies a little per unit).
+FINGER_RANGE = (0.0, 6800.0)
+
+#: Arrival, as kinova-ros judges it (but comparing rotations by angle, not Euler angles element-wise).
+POSITION_TOLERANCE_M = 0.01
+ANGLE_TOLERANCE_RAD = math.radians(2.0)
+
+#: Stall: the firmware stops short of an unreachable goal without an error, so watch for progress.
+STALL_INTERVAL_S = 1.0
+STALL_DISTANCE_M = 0.005
+STALL_ANGLE_RAD = 0.005
+
+#: The goal is re-sent this often until it is reached (kinova-ros: without it the arm may stop halfway).
+RESEND_INTERVAL_S = 0.1

@@ -171,3 +171,23 @@ def test_clock_reset_and_bad_input():
 def test_bad_params_raise(kwargs):
     with pytest.raises(ValueError):
         FixationParams(**kwargs)
+
+
+def test_streaming_dispersion_equals_the_batch_formula_over_the_window():
+    rng = np.random.default_rng(6)
+    n = 9000  # more than one exact re-summation period
+    t = np.cumsum(rng.uniform(0.002, 0.012, n))
+    pos = np.clip(0.5 + np.cumsum(rng.normal(0, 0.004, (n, 2)), axis=0), 0, 1)
+    conf = rng.uniform(0.0, 1.0, n)
+    d = FixationDetector()
+    for k in range(n):
+        state = d.update(GazePoint(float(t[k]), (float(pos[k, 0]), float(pos[k, 1])), float(conf[k])))
+        if k % 97:
+            continue
+        first = max(0, int(np.searchsorted(t, t[k] - 1.0, side="right")) - 1)  # one sample at/before the horizon
+        sel = slice(first, k + 1)
+        keep = conf[sel] >= 0.6
+        if keep.any():
+            # sqrt of a rounded-to-zero variance is ~1e-8; thresholds are ~1e-2
+            assert state.dispersion == pytest.approx(weighted_dispersion(pos[sel][keep], conf[sel][keep]), abs=1e-6)
+            assert state.n_confident == keep.sum()

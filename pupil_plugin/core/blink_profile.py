@@ -228,7 +228,7 @@ class NoProfileFit:
 
 def _responses(samples: Sequence[OpennessSample], cues: Sequence[Cue], threshold: float, openness: OpennessParams,
                window: tuple[float, float]) -> list[CueResult]:
-    detector = BlinkDetector(_SEARCH_BLINK)
+    detector = BlinkDetector(_SEARCH_BLINK)  # the samples between the cue windows are left out: gaps reset it
     blinks = [e for s in refilter_openness(samples, replace(openness, shade_threshold=threshold))
               for e in detector.update(s) if isinstance(e, Blink)]
     onsets = np.array([b.onset_s for b in blinks])
@@ -243,7 +243,7 @@ def _responses(samples: Sequence[OpennessSample], cues: Sequence[Cue], threshold
 
 def fit_blink_profile(samples: Sequence[OpennessSample], cues: Sequence[Cue], *,
                       base: BlinkProfile = BlinkProfile(), response_window_s: tuple[float, float] = (0.1, 2.0),
-                      min_cues: int = 4, min_fraction_correct: float = 0.8, n_thresholds: int = 40,
+                      min_cues: int = 4, min_fraction_correct: float = 0.8, n_thresholds: int = 30,
                       user: str = "", fitted_from: str = "") -> ProfileFit | NoProfileFit:
     """Fit ``shade_threshold`` and the blink timing windows from a recording with cued blinks.
 
@@ -284,7 +284,11 @@ def fit_blink_profile(samples: Sequence[OpennessSample], cues: Sequence[Cue], *,
                             "no blink visible in the eye video?")
     thresholds = np.linspace(open_level + 0.1 * (top - open_level), open_level + 0.9 * (top - open_level),
                              n_thresholds)
-    scores = np.array([sum(r.correct for r in _responses(samples, cues, th, base.openness, response_window_s))
+    near_cues = np.zeros(len(t), dtype=bool)
+    for cue in cues:  # only the responses matter for the search; skip the rest of the recording
+        near_cues |= (t >= cue.t_pupil_s + lo_win - 0.5) & (t <= cue.t_pupil_s + hi_win + 0.5)
+    windows = [s for s, keep in zip(samples, near_cues) if keep]
+    scores = np.array([sum(r.correct for r in _responses(windows, cues, th, base.openness, response_window_s))
                        for th in thresholds])
     best = scores.max()
     if best < min_fraction_correct * len(cues):
@@ -299,7 +303,7 @@ def fit_blink_profile(samples: Sequence[OpennessSample], cues: Sequence[Cue], *,
             start = None
     first, last = max(runs, key=lambda r: r[1] - r[0])
     threshold = float(0.5 * (thresholds[first] + thresholds[last]))
-    results = _responses(samples, cues, threshold, base.openness, response_window_s)
+    results = _responses(windows, cues, threshold, base.openness, response_window_s)
     correct = [r for r in results if r.correct]
     durations = np.array([b.duration_s for r in correct for b in r.blinks])
     gaps = np.array([r.blinks[1].onset_s - r.blinks[0].offset_s for r in correct if len(r.blinks) == 2])

@@ -174,12 +174,18 @@ class FixationState:
 class FixationDetector:
     """Streaming fixation over the last ``minimum_fixation_duration_s``: ``update(GazePoint) -> FixationState``.
 
+    Keeps running confidence-weighted sums of the window's confident samples, so an update costs the same
+    whatever the gaze rate; the sums are recomputed exactly every ``_RESUM_EVERY`` updates to stop rounding drift.
+
     Parameters
     ----------
     params : FixationParams
     intrinsics : CameraIntrinsics, optional
-        World camera intrinsics, for the angular dispersion (required when ``params.method == "angular"``).
+        World camera intrinsics, for the angular dispersion (required when ``params.method == "angular"``; when
+        given, the O(N²) angle is computed on every update).
     """
+
+    _RESUM_EVERY = 4096
 
     def __init__(self, params: FixationParams = FixationParams(), *, intrinsics: CameraIntrinsics | None = None):
         if params.method == "angular" and intrinsics is None:
@@ -187,41 +193,61 @@ class FixationDetector:
         self.params = params
         self.intrinsics = intrinsics
         self._window: deque[GazePoint] = deque()
+        self.reset()
 
     def reset(self) -> None:
         self._window.clear()
+        self._sums = np.zeros(6)  # Σc, Σc·u, Σc·v, Σc·u², Σc·v², count of confident samples
+        self._updates = 0
+
+    def _terms(self, point: GazePoint) -> np.ndarray | None:
+        if point.confidence < self.params.min_confidence:
+            return None
+        c, (u, v) = point.confidence, point.norm_pos
+        return np.array([c, c * u, c * v, c * u * u, c * v * v, 1.0])
 
     def update(self, point: GazePoint) -> FixationState:
         if not isinstance(point, GazePoint):
             raise ValueError(f"FixationDetector.update needs a GazePoint, got {type(point).__name__}")
+        u, v = point.norm_pos
+        if not (math.isfinite(point.t_pupil_s) and math.isfinite(point.confidence) and math.isfinite(u)
+                and math.isfinite(v)):
+            raise ValueError(f"gaze point must be finite, got {point}")
         window = self._window
         if window and point.t_pupil_s < window[-1].t_pupil_s:
-            window.clear()  # clock reset
+            self.reset()  # clock reset
         window.append(point)
+        terms = self._terms(point)
+        if terms is not None:
+            self._sums += terms
         horizon = point.t_pupil_s - self.params.minimum_fixation_duration_s
         # Keep one sample at or before the horizon so that a full window can be told from a short one.
         while len(window) > 1 and window[1].t_pupil_s <= horizon:
-            window.popleft()
+            terms = self._terms(window.popleft())
+            if terms is not None:
+                self._sums -= terms
+        self._updates += 1
+        if self._updates % self._RESUM_EVERY == 0:
+            self._sums = sum((t for t in map(self._terms, window) if t is not None), np.zeros(6))
         return self._state(point.t_pupil_s)
 
     def _state(self, t: float) -> FixationState:
         p = self.params
         span = t - self._window[0].t_pupil_s
-        confident = [g for g in self._window if g.confidence >= p.min_confidence]
-        n = len(confident)
-        nan2 = (math.nan, math.nan)
-        if n == 0:
-            return FixationState(t, False, 0.0, math.nan, nan2, span, 0, "no confident gaze samples")
-        points = np.array([g.norm_pos for g in confident])
-        weights = np.array([g.confidence for g in confident])
-        dispersion = weighted_dispersion(points, weights)
-        centroid = tuple(float(c) for c in weighted_centroid(points, weights))
+        total, su, sv, suu, svv, count = self._sums
+        n = int(round(count))
+        if n == 0 or total <= 0:
+            return FixationState(t, False, 0.0, math.nan, (math.nan, math.nan), span, 0, "no confident gaze samples")
+        mean_u, mean_v = su / total, sv / total
+        # Σc(u-ū)²/Σc = Σc·u²/Σc − ū² (Eq. 4.3); clipped at 0 against rounding.
+        dispersion = math.sqrt(max(suu / total - mean_u * mean_u, 0.0) + max(svv / total - mean_v * mean_v, 0.0))
         angle = math.nan
         if self.intrinsics is not None:
+            points = np.array([g.norm_pos for g in self._window if g.confidence >= p.min_confidence])
             angle = max_pairwise_angle_deg(rays_from_norm_pos(points, self.intrinsics))
 
         def state(fixating: bool, reason: str = "") -> FixationState:
-            return FixationState(t, fixating, dispersion, angle, centroid, span, n, reason)
+            return FixationState(t, fixating, dispersion, angle, (mean_u, mean_v), span, n, reason)
 
         if span < p.minimum_fixation_duration_s:
             return state(False, f"window of {span:.2f} s is shorter than {p.minimum_fixation_duration_s:.2f} s")

@@ -1,0 +1,158 @@
+"""EyeEventDetector: Pupil datums at the edge, EyeStatus per gaze sample, latched flags, commands."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.messages import EyeStatus
+from pupil_plugin.core.blink_detector import Blink, DoubleBlink
+from pupil_plugin.core.blink_profile import BlinkProfile
+from pupil_plugin.core.command_gate import GateParams
+from pupil_plugin.core.eye_events import (EyeEventDetector, GazeSample, InvalidDatum, PupilSample,
+                                          gaze_sample_from_pupil, pupil_sample_from_pupil)
+from pupil_plugin.core.fixation_detector import GazePoint
+from pupil_plugin.core.pupil_blink_baseline import PupilConfidence
+from test_eye_synthetic import GazeTrack, deliberate_double_blink, gaze_samples, openness_stream
+
+MONO = {"topic": "gaze.3d.0.", "timestamp": 12.5, "confidence": 0.93, "norm_pos": [0.4, 0.6],
+        "eye_center_3d": [20.0, 15.0, -20.0], "gaze_normal_3d": [0.0, 0.6, 0.8],
+        "gaze_point_3d": [20.0, 315.0, 380.0], "base_data": []}
+BINO = {"topic": "gaze.3d.01.", "timestamp": 3.0, "confidence": 0.9, "norm_pos": [0.5, 0.5],
+        "eye_centers_3d": {"0": [20.0, 15.0, -20.0], "1": [-40.0, 15.0, -20.0]},
+        "gaze_normals_3d": {"0": [0.1, 0.0, 0.995], "1": [-0.1, 0.0, 0.995]}}
+PUPIL_2D = {"topic": "pupil.1.2d", "id": 1, "timestamp": 4.0, "confidence": 0.8, "method": "2d c++",
+            "norm_pos": [0.5, 0.5], "diameter": 30.0,
+            "ellipse": {"center": [96.5, 80.25], "axes": [30.0, 32.0], "angle": 10.0}}
+
+
+def test_monocular_gaze_is_converted_to_metres_and_a_unit_normal():
+    g = gaze_sample_from_pupil(MONO)
+    assert isinstance(g, GazeSample) and isinstance(g, GazePoint)
+    assert g.t_pupil_s == 12.5 and g.confidence == 0.93 and g.norm_pos == (0.4, 0.6)
+    assert g.eye_center_m == pytest.approx((0.020, 0.015, -0.020))
+    assert g.gaze_normal == pytest.approx((0.0, 0.6, 0.8))
+
+
+def test_binocular_gaze_uses_the_cyclopean_ray():
+    g = gaze_sample_from_pupil(BINO)
+    assert g.eye_center_m == pytest.approx((-0.010, 0.015, -0.020))
+    assert g.gaze_normal == pytest.approx((0.0, 0.0, 1.0))
+
+
+def test_2d_gaze_has_no_ray():
+    g = gaze_sample_from_pupil({"topic": "gaze.2d.0.", "timestamp": 1.0, "confidence": 0.7, "norm_pos": [0.1, 0.2]})
+    assert g and g.gaze_normal is None and g.eye_center_m is None
+
+
+@pytest.mark.parametrize("change, word", [({"timestamp": math.nan}, "timestamp"), ({"confidence": 1.5}, "confidence"),
+                                          ({"norm_pos": [0.1]}, "norm_pos"), ({"norm_pos": "ab"}, "norm_pos"),
+                                          ({"gaze_normal_3d": [0, 0, math.inf]}, "gaze_normal_3d"),
+                                          ({"confidence": True}, "confidence")])
+def test_bad_gaze_datums_are_values_not_exceptions(change, word):
+    bad = gaze_sample_from_pupil({**MONO, **change})
+    assert isinstance(bad, InvalidDatum) and not bad and word in bad.reason
+    assert not gaze_sample_from_pupil(["not", "a", "dict"])
+
+
+def test_zero_gaze_normal_means_no_ray():
+    g = gaze_sample_from_pupil({**MONO, "gaze_normal_3d": [0.0, 0.0, 0.0]})
+    assert g and g.gaze_normal is None
+
+
+def test_pupil_datum_conversion():
+    p = pupil_sample_from_pupil(PUPIL_2D)
+    assert isinstance(p, PupilSample) and isinstance(p, PupilConfidence)
+    assert (p.topic, p.eye_id, p.t_pupil_s, p.confidence, p.centre_px) == ("pupil.1.2d", 1, 4.0, 0.8, (96.5, 80.25))
+    no_id = {k: v for k, v in PUPIL_2D.items() if k != "id"}
+    assert pupil_sample_from_pupil(no_id).eye_id == 1
+    for bad in ({**PUPIL_2D, "topic": "gaze.3d.0."}, {**PUPIL_2D, "id": 3}, {**PUPIL_2D, "ellipse": None},
+                {**PUPIL_2D, "timestamp": "x"}, 42):
+        result = pupil_sample_from_pupil(bad)
+        assert isinstance(result, InvalidDatum) and result.reason
+
+
+def _command_stream(rng, n=3):
+    starts, targets, blinks, t = [0.0], [rng.uniform(0.3, 0.7, 2)], [], 0.0
+    for _ in range(n):
+        pair = deliberate_double_blink(t + 1.5, rng)
+        blinks += pair
+        t = pair[1].end_s + 1.0
+        starts.append(t)
+        targets.append(rng.uniform(0.3, 0.7, 2))
+    times = np.arange(0.0, t + 0.5, 1 / 120)
+    track = GazeTrack(np.array(starts), np.array(targets))
+    return openness_stream(times, blinks, rng), gaze_samples(times, track, blinks, rng), blinks
+
+
+def test_statuses_one_per_gaze_sample_with_flags_latched_once():
+    rng = np.random.default_rng(0)
+    openness, gazes, blinks = _command_stream(rng)
+    out = EyeEventDetector(tracker_id="alice", unix_minus_pupil_s=1.7e9).update(openness, gazes)
+    assert len(out.statuses) == len(gazes)
+    assert all(isinstance(s, EyeStatus) and s.tracker_id == "alice" for s in out.statuses)
+    assert sum(s.blink for s in out.statuses) == len(blinks)
+    assert sum(s.double_blink for s in out.statuses) == 3
+    assert sum(s.command for s in out.statuses) == 3 == len(out.commands)
+    assert [type(e) for e in out.blink_events].count(DoubleBlink) == 3
+    assert out.statuses[0].t_unix_ns == round((gazes[0].t_pupil_s + 1.7e9) * 1e9)
+    # a command flag comes after its double blink flag
+    first_double = next(i for i, s in enumerate(out.statuses) if s.double_blink)
+    first_command = next(i for i, s in enumerate(out.statuses) if s.command)
+    assert first_command > first_double
+    closed = [s for s in out.statuses if s.is_closed]
+    assert closed and all(s.openness < 0.5 for s in closed)
+    assert any(s.is_fixating for s in out.statuses) and all(s.dispersion >= 0 for s in out.statuses)
+
+
+def test_batched_and_one_by_one_feeding_agree():
+    rng = np.random.default_rng(1)
+    openness, gazes, _ = _command_stream(rng, n=2)
+    whole = EyeEventDetector().update(openness, gazes)
+    parts = EyeEventDetector()
+    statuses = []
+    for k in range(0, len(gazes), 4):  # world frames of 4 gaze samples, openness for the same span
+        t0, t1 = gazes[k].t_pupil_s, gazes[min(k + 4, len(gazes) - 1)].t_pupil_s
+        batch_o = [s for s in openness if t0 <= s.t_pupil_s < t1 or (k + 4 >= len(gazes) and s.t_pupil_s >= t0)]
+        statuses += parts.update(batch_o, gazes[k:k + 4]).statuses
+    assert [s.command for s in statuses] == [s.command for s in whole.statuses]
+
+
+def test_without_3d_gaze_the_last_ray_is_repeated():
+    d = EyeEventDetector()
+    first, _ = d.add_gaze(GazeSample(0.0, (0.5, 0.5), 0.9))
+    assert first.gaze_normal == (0.0, 0.0, 1.0) and first.eye_center_m == (0.0, 0.0, 0.0)
+    d.add_gaze(GazeSample(0.01, (0.5, 0.5), 0.9, (0.0, 0.6, 0.8), (0.02, 0.015, -0.02)))
+    later, _ = d.add_gaze(GazeSample(0.02, (0.5, 0.5), 0.9))
+    assert later.gaze_normal == pytest.approx((0.0, 0.6, 0.8)) and later.eye_center_m == (0.02, 0.015, -0.02)
+
+
+def test_openness_is_the_more_open_eye():
+    rng = np.random.default_rng(2)
+    times = np.arange(0.0, 0.5, 1 / 120)
+    left = openness_stream(times, [], rng, eye_id=0)
+    d = EyeEventDetector()
+    d.update(left)
+    status, _ = d.add_gaze(GazeSample(0.5, (0.5, 0.5), 0.9))
+    assert status.openness > 0.9
+
+
+def test_gate_disabled_profile_commands_on_every_double_blink():
+    rng = np.random.default_rng(3)
+    openness, gazes, _ = _command_stream(rng, n=2)
+    out = EyeEventDetector(BlinkProfile(gate=GateParams(enabled=False))).update(openness, gazes)
+    assert len(out.commands) == 2 and all("gate disabled" in c.reason for c in out.commands)
+
+
+def test_reset_refuses_pending_double_blinks():
+    d = EyeEventDetector()
+    d.gate.add_blink_events([DoubleBlink(Blink(1.0, 1.1), Blink(1.3, 1.4))], 1.4)
+    refused = d.reset(1.5, "recording changed")
+    assert len(refused) == 1 and not refused[0] and refused[0].reason == "recording changed"
+
+
+def test_add_gaze_rejects_wrong_types():
+    with pytest.raises(ValueError, match="GazeSample"):
+        EyeEventDetector().add_gaze(MONO)

@@ -1,0 +1,278 @@
+"""The project's lossless depth recording: ``depth.pldata`` (16-bit PNG frames) + ``depth_timestamps.npy``.
+
+Format (see ``docs/recording.md`` for the reasons): a Pupil ``.pldata`` stream named ``depth`` — the exact framing
+of :mod:`.pldata` — with one datum per depth frame::
+
+    {"topic": "depth", "timestamp": <Pupil time, s>, "format": "png16", "depth_unit_m": 0.001,
+     "width": <px>, "height": <px>, "png": <bin: a 16-bit greyscale PNG of the frame in depth units>}
+
+plus ``depth_timestamps.npy`` (float64, index-aligned, written on close like every Pupil stream). Pixel value
+``v`` means ``v * depth_unit_m`` metres along the camera's optical axis (z, not range); ``0`` means "no depth".
+Frames are independent PNGs, so frame *i* is one seek and one decode (random access); each record carries its own
+unit and size, so a file cut short still describes itself, and Pupil's own ``load_pldata_file(rec_dir, "depth")``
+reads it. Reading needs numpy, msgpack and cv2 only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .checks import check_finite, check_frame_size, check_next_time
+from .pldata import PldataReader, PldataWriter
+from .problems import Damage, DecodeError, raise_if_damaged
+from .timestamps import TimeIndex
+
+__all__ = [
+    "DEPTH_STREAM",
+    "DEPTH_FORMAT",
+    "DEFAULT_DEPTH_UNIT_M",
+    "MAX_DEPTH_UNITS",
+    "depth_units_from_m",
+    "depth_m_from_units",
+    "encode_depth_png",
+    "DepthWriter",
+    "DepthReader",
+]
+
+DEPTH_STREAM = "depth"
+DEPTH_FORMAT = "png16"
+#: RealSense D400 default ``depth_units``: 1 mm per unit, 65.535 m at most.
+DEFAULT_DEPTH_UNIT_M = 0.001
+MAX_DEPTH_UNITS = np.iinfo(np.uint16).max
+# zlib level 1 with the RLE strategy: measured the fastest lossless setting that keeps up at 30 FPS on one core,
+# and slightly smaller than the default filter strategy on noisy depth (benchmarks/bench_depth_format.py).
+_PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+
+
+def _check_unit(depth_unit_m) -> float:
+    unit = check_finite(depth_unit_m, name="depth_unit_m")
+    if not 1e-6 <= unit <= 1.0:
+        raise ValueError(f"depth_unit_m must be between 1 µm and 1 m, got {unit}")
+    return unit
+
+
+def depth_units_from_m(depth_m, depth_unit_m: float = DEFAULT_DEPTH_UNIT_M) -> np.ndarray:
+    """Quantise metric depth to uint16 units, rounding to nearest.
+
+    Parameters
+    ----------
+    depth_m : (H, W) float
+        Metres along the optical axis; NaN, ±inf and values ≤ 0 mean "no depth".
+    depth_unit_m : float
+        Metres per unit.
+
+    Returns
+    -------
+    (H, W) uint16
+        0 where there is no depth.
+
+    Raises
+    ------
+    ValueError
+        When a valid depth exceeds what uint16 can hold (``65535 * depth_unit_m``).
+    """
+    unit = _check_unit(depth_unit_m)
+    depth = np.asarray(depth_m, dtype=np.float64)
+    if depth.ndim != 2:
+        raise ValueError(f"depth_m must be (H, W), got shape {depth.shape}")
+    valid = np.isfinite(depth) & (depth > 0)
+    units = np.zeros(depth.shape, dtype=np.float64)
+    np.divide(depth, unit, out=units, where=valid)
+    units = np.rint(units)
+    if units.max(initial=0.0) > MAX_DEPTH_UNITS:
+        raise ValueError(f"depth up to {float(depth[valid].max()):.3f} m does not fit uint16 at "
+                         f"{unit} m per unit (max {MAX_DEPTH_UNITS * unit:.3f} m)")
+    return units.astype(np.uint16)
+
+
+def depth_m_from_units(depth_units, depth_unit_m: float = DEFAULT_DEPTH_UNIT_M) -> np.ndarray:
+    """(H, W) uint16 units → (H, W) float32 metres (0 stays 0 = no depth)."""
+    units = np.asarray(depth_units)
+    if units.dtype != np.uint16 or units.ndim != 2:
+        raise ValueError(f"depth_units must be (H, W) uint16, got {units.dtype} {units.shape}")
+    # In float64, then rounded once: the float32 nearest to the true depth (3500 units of 1 mm give 3.5, not
+    # the 3.5000002 of a float32 product).
+    return (units * _check_unit(depth_unit_m)).astype(np.float32)
+
+
+def encode_depth_png(depth_units) -> bytes:
+    """A 16-bit greyscale PNG of (H, W) uint16 ``depth_units`` (lossless)."""
+    units = np.asarray(depth_units)
+    if units.dtype != np.uint16 or units.ndim != 2:
+        raise ValueError(f"depth_units must be (H, W) uint16, got {units.dtype} {units.shape}")
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(units), _PNG_PARAMS)
+    if not ok:
+        raise RuntimeError("OpenCV failed to encode a 16-bit PNG")
+    return png.tobytes()
+
+
+class DepthWriter:
+    """Write depth frames into ``<rec_dir>/depth.pldata`` (+ ``depth_timestamps.npy`` on close).
+
+    Parameters
+    ----------
+    frame_size : (width, height)
+        Every frame must have this size.
+    depth_unit_m : float
+        Metres per stored unit (RealSense: the sensor's ``get_depth_scale()``).
+    """
+
+    def __init__(self, rec_dir, *, frame_size, depth_unit_m: float = DEFAULT_DEPTH_UNIT_M,
+                 name: str = DEPTH_STREAM):
+        self.frame_size = check_frame_size(frame_size)
+        self.depth_unit_m = _check_unit(depth_unit_m)
+        self._writer = PldataWriter(rec_dir, name)
+        self.path = self._writer.path
+        self._last_t: float | None = None
+
+    def __len__(self) -> int:
+        return len(self._writer)
+
+    @property
+    def closed(self) -> bool:
+        return self._writer.closed
+
+    @property
+    def last_timestamp_s(self) -> float | None:
+        return self._last_t
+
+    def write_units(self, depth_units, t_pupil_s: float) -> None:
+        """Append one frame given in depth units: (height, width) uint16, 0 = no depth."""
+        t = check_next_time(t_pupil_s, self._last_t, what="depth")
+        units = np.asarray(depth_units)
+        width, height = self.frame_size
+        if units.dtype != np.uint16 or units.shape != (height, width):
+            raise ValueError(f"depth frame must be uint16 ({height}, {width}), got {units.dtype} {units.shape}")
+        self._writer.append({
+            "topic": DEPTH_STREAM, "timestamp": t, "format": DEPTH_FORMAT, "depth_unit_m": self.depth_unit_m,
+            "width": width, "height": height, "png": encode_depth_png(units),
+        })
+        self._last_t = t
+
+    def write_m(self, depth_m, t_pupil_s: float) -> None:
+        """Append one frame of metric depth (height, width) float; NaN / ≤ 0 = no depth."""
+        self.write_units(depth_units_from_m(depth_m, self.depth_unit_m), t_pupil_s)
+
+    def close(self) -> None:
+        self._writer.close()
+
+    def __enter__(self) -> "DepthWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class DepthReader:
+    """Random access to a recorded depth stream.
+
+    ``len(reader)`` frames; ``reader.depth_m(i)`` is (H, W) float32 metres (0 = no depth), ``reader.units(i)`` the
+    stored uint16, ``reader.timestamps[i]`` the Pupil time. Damage (cut-off file, missing timestamps) is listed in
+    ``damage``; a frame whose bytes are broken raises :class:`DecodeError` when it is read.
+
+    Raises
+    ------
+    FileNotFoundError
+        When ``depth.pldata`` does not exist.
+    DecodeError
+        When its first record is not a ``png16`` depth frame (this is not a depth stream).
+    """
+
+    def __init__(self, rec_dir, name: str = DEPTH_STREAM):
+        self._data = PldataReader(rec_dir, name)
+        self.path: Path = self._data.path
+        self.timestamps = self._data.timestamps
+        damage = list(self._data.damage)
+        self.frame_size: tuple[int, int] | None = None
+        self.depth_unit_m: float | None = None
+        if len(self._data):
+            try:
+                first = self._data[0]
+                self._check_header(first, 0)
+            except DecodeError:
+                self._data.close()
+                raise
+            self.frame_size = (first["width"], first["height"])
+            self.depth_unit_m = float(first["depth_unit_m"])
+        if len(self.timestamps) > 1 and not np.all(np.diff(self.timestamps) > 0):
+            damage.append(Damage(self._data.timestamps_path.name, "depth timestamps do not increase strictly"))
+        self.damage: tuple[Damage, ...] = tuple(damage)
+        self._time_index: TimeIndex | None = None
+
+    def _check_header(self, datum: dict, index: int) -> None:
+        def bad(reason: str) -> DecodeError:
+            return DecodeError(f"{self.path.name} record {index}: {reason}")
+
+        if datum.get("format") != DEPTH_FORMAT:
+            raise bad(f"format is {datum.get('format')!r}, expected {DEPTH_FORMAT!r}")
+        if not isinstance(datum.get("png"), bytes):
+            raise bad("has no 'png' bytes")
+        size = (datum.get("width"), datum.get("height"))
+        unit = datum.get("depth_unit_m")
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
+            raise bad(f"width/height {size} are not positive integers")
+        if isinstance(unit, bool) or not isinstance(unit, (int, float)) or not 0 < unit <= 1:
+            raise bad(f"depth_unit_m {unit!r} is not a unit in metres")
+        if self.frame_size is not None and (size != self.frame_size or float(unit) != self.depth_unit_m):
+            raise bad(f"size {size} / unit {unit} differ from the first frame's {self.frame_size} / "
+                      f"{self.depth_unit_m}")
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def units(self, index: int) -> np.ndarray:
+        """Frame ``index`` as stored: (H, W) uint16 depth units, 0 = no depth."""
+        datum = self._data[index]
+        self._check_header(datum, index)
+        units = cv2.imdecode(np.frombuffer(datum["png"], dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        width, height = self.frame_size
+        if units is None or units.dtype != np.uint16 or units.shape != (height, width):
+            got = "undecodable bytes" if units is None else f"{units.dtype} {units.shape}"
+            raise DecodeError(f"{self.path.name} record {index}: PNG holds {got}, expected uint16 "
+                              f"({height}, {width})")
+        return units
+
+    def depth_m(self, index: int) -> np.ndarray:
+        """Frame ``index`` in metres: (H, W) float32, 0 = no depth."""
+        return depth_m_from_units(self.units(index), self.depth_unit_m)
+
+    __getitem__ = depth_m
+
+    def __iter__(self) -> Iterator[tuple[int, float, np.ndarray]]:
+        for i in range(len(self)):
+            yield i, float(self.timestamps[i]), self.depth_m(i)
+
+    @property
+    def time_index(self) -> TimeIndex:
+        if self._time_index is None:
+            self._time_index = TimeIndex(self.timestamps)
+        return self._time_index
+
+    def nearest(self, t_pupil_s: float) -> int:
+        """Index of the depth frame closest in time to ``t_pupil_s`` (e.g. a world frame's); -1 when empty."""
+        return self.time_index.nearest(t_pupil_s)
+
+    def between(self, t0_s: float, t1_s: float) -> Iterator[tuple[int, float, np.ndarray]]:
+        """``(index, t_pupil_s, depth_m)`` of the frames with ``t0_s <= t < t1_s``, in time order."""
+        for i in self.time_index.indices_between(t0_s, t1_s):
+            yield int(i), float(self.timestamps[i]), self.depth_m(int(i))
+
+    def raise_if_damaged(self) -> None:
+        raise_if_damaged(self.damage)
+
+    def close(self) -> None:
+        self._data.close()
+
+    def __enter__(self) -> "DepthReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"DepthReader({str(self.path)!r}, frames={len(self)}, size={self.frame_size}, " \
+               f"unit_m={self.depth_unit_m}, damage={len(self.damage)})"

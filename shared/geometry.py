@@ -244,7 +244,12 @@ def euler_xyz_from_matrix(R) -> np.ndarray:
         # cos(θy) = 0: R[1,0] = sin(θx ± θz), R[1,1] = cos(θx ± θz) with θz = 0.
         theta_z = 0.0
         theta_x = float(np.arctan2(R[2, 1], R[1, 1]))
-    return np.array([theta_x, theta_y, theta_z])
+    # atan2 returns -π for a negative zero; the documented range is (-π, π].
+    return np.array([_half_open_angle(theta_x), theta_y, _half_open_angle(theta_z)])
+
+
+def _half_open_angle(angle_rad: float) -> float:
+    return angle_rad + 2.0 * np.pi if angle_rad <= -np.pi else angle_rad
 
 
 # --- rigid transforms --------------------------------------------------------------------------------

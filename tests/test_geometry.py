@@ -103,7 +103,9 @@ def test_euler_xyz_is_scipy_intrinsic_XYZ(theta_x, theta_y, theta_z):
     assert np.allclose(R, g.rot_x(theta_x) @ g.rot_y(theta_y) @ g.rot_z(theta_z))
     back = g.euler_xyz_from_matrix(R)
     assert np.allclose(g.matrix_from_euler_xyz(*back), R, atol=1e-9)
-    assert np.allclose(back, Rotation.from_matrix(R).as_euler("XYZ"), atol=1e-6)
+    assert np.all((back[[0, 2]] > -np.pi) & (back[[0, 2]] <= np.pi))
+    difference = back - Rotation.from_matrix(R).as_euler("XYZ")
+    assert np.allclose(np.angle(np.exp(1j * difference)), 0.0, atol=1e-6)  # equal modulo 2π
 
 
 @given(angles, st.sampled_from([np.pi / 2, -np.pi / 2]), angles)

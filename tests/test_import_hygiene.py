@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import json
 import pkgutil
 import subprocess
@@ -22,8 +23,12 @@ EDGE_PREFIXES = (
     "robot_daemon.kinova",
 )
 
-FORBIDDEN = ("zenoh", "ctypes", "pyglui", "pyrealsense2", "plugin", "zmq_tools", "file_methods",
+#: Host libraries no core module may load, directly or through another module.
+FORBIDDEN = ("zenoh", "pyglui", "pyrealsense2", "plugin", "zmq_tools", "file_methods",
              "pupil_detector_plugins", "video_capture", "camera_models", "glfw", "OpenGL", "zmq")
+#: Modules a core module may not import itself. numpy >= 2.4 loads ctypes on import, so ctypes can only be
+#: checked in the source.
+FORBIDDEN_IN_SOURCE = FORBIDDEN + ("ctypes",)
 
 
 def _all_modules() -> list[str]:
@@ -63,3 +68,20 @@ def test_core_module_imports_no_host_library(module):
     assert out.returncode == 0, out.stderr
     loaded = json.loads(out.stdout.strip().splitlines()[-1])
     assert loaded == [], f"{module} loaded host modules {loaded}"
+
+
+def _source_path(module: str) -> Path:
+    path = REPO / Path(*module.split("."))
+    return path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+
+
+@pytest.mark.parametrize("module", CORE_MODULES)
+def test_core_module_source_imports_no_host_library(module):
+    tree = ast.parse(_source_path(module).read_text(), filename=str(_source_path(module)))
+    imported = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imported.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            imported.add(node.module.split(".")[0])
+    assert not imported & set(FORBIDDEN_IN_SOURCE), f"{module} imports {sorted(imported & set(FORBIDDEN_IN_SOURCE))}"

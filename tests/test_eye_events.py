@@ -156,3 +156,24 @@ def test_reset_refuses_pending_double_blinks():
 def test_add_gaze_rejects_wrong_types():
     with pytest.raises(ValueError, match="GazeSample"):
         EyeEventDetector().add_gaze(MONO)
+
+
+def test_openness_from_recorded_frames_matches_datums_by_time():
+    from pupil_plugin.core.eye_events import openness_from_eye_frames
+    from test_eye_synthetic import EyeGeometry, render_eye
+
+    g, rng = EyeGeometry(), np.random.default_rng(4)
+    image = render_eye(g, g.lid_row(1.0), rng)
+    bgr = np.repeat(image[:, :, None], 3, axis=2)
+    frames = [(1.0, image), (1.01, bgr), (1.02, image), (1.03, image)]
+    datum = lambda t, eye, topic, centre, conf: {"topic": topic, "id": eye, "timestamp": t, "confidence": conf,
+                                                 "ellipse": {"center": centre, "axes": [60, 60], "angle": 0}}
+    datums = [datum(1.0, 0, "pupil.0.2d", [200, 210], 0.95), datum(1.0, 0, "pupil.0.3d", [5, 5], 0.95),
+              datum(1.0101, 0, "pupil.0.2d", [201, 211], 0.9), datum(1.02, 1, "pupil.1.2d", [9, 9], 0.9),
+              {"topic": "pupil.0.2d", "broken": True}]
+    out = list(openness_from_eye_frames(frames, datums, eye_id=0))
+    assert [s.centre_px for s in out] == [(200, 210), (201, 211), (201, 211), (201, 211)]
+    assert [s.centre_held for s in out] == [False, False, True, True]  # no eye0 datum near 1.02 and 1.03
+    assert all(not s.is_closed for s in out)
+    only_3d = [d for d in datums[:2] if "3d" in d["topic"]]
+    assert list(openness_from_eye_frames(frames[:1], only_3d, eye_id=0))[0].centre_px == (5, 5)

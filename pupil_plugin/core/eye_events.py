@@ -14,14 +14,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterable, Mapping
+from typing import Iterable, Iterator, Mapping
+
+import cv2
+import numpy as np
 
 from shared.messages import EyeStatus
 from pupil_plugin.core.blink_detector import Blink, BlinkDetector, BlinkEvent, DoubleBlink
 from pupil_plugin.core.blink_profile import BlinkProfile
 from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.command_gate import CommandDecision, CommandGate
-from pupil_plugin.core.eye_openness import OpennessSample
+from pupil_plugin.core.eye_openness import EyeOpenness, NoOpenness, OpennessParams, OpennessSample
 from pupil_plugin.core.fixation_detector import FixationDetector, FixationState, GazePoint
 from pupil_plugin.core.pupil_blink_baseline import PupilConfidence
 
@@ -31,6 +34,7 @@ __all__ = [
     "InvalidDatum",
     "gaze_sample_from_pupil",
     "pupil_sample_from_pupil",
+    "openness_from_eye_frames",
     "EyeEventsOutput",
     "EyeEventDetector",
 ]
@@ -149,6 +153,40 @@ def pupil_sample_from_pupil(datum) -> PupilSample | InvalidDatum:
     if centre is None:
         return InvalidDatum("pupil datum has no ellipse.center")
     return PupilSample(topic, t, confidence, eye_id, centre)
+
+
+def openness_from_eye_frames(frames: Iterable[tuple[float, np.ndarray]], pupil_datums: Iterable, *, eye_id: int,
+                             params: OpennessParams = OpennessParams(),
+                             max_time_offset_s: float = 0.002) -> Iterator[OpennessSample | NoOpenness]:
+    """Openness of recorded eye frames, with the 2D pupil centres Pupil recorded for them (replay, calibration).
+
+    Parameters
+    ----------
+    frames : iterable of (t_pupil_s, image)
+        Eye frames in time order; images gray (h, w) or BGR (h, w, 3) uint8, raw orientation.
+    pupil_datums : iterable of dict
+        ``pupil.pldata`` datums; those of ``eye_id`` with "2d" in the topic are used (the 3D ones when there is
+        no 2D datum at all). A frame takes the datum whose timestamp is within ``max_time_offset_s`` of its own
+        (Pupil stamps the datum with the frame's time); a frame without one counts as "pupil not detected".
+    """
+    by_kind: dict[bool, list[PupilSample]] = {True: [], False: []}
+    for datum in pupil_datums:
+        sample = pupil_sample_from_pupil(datum)
+        if sample and sample.eye_id == eye_id:
+            by_kind["2d" in sample.topic].append(sample)
+    detections = sorted(by_kind[True] or by_kind[False], key=lambda p: p.t_pupil_s)
+    times = np.array([p.t_pupil_s for p in detections])
+    meter = EyeOpenness(params, eye_id=eye_id)
+    for t, image in frames:
+        if image.ndim == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        k = int(np.searchsorted(times, t))
+        near = [j for j in (k - 1, k) if 0 <= j < len(times) and abs(times[j] - t) <= max_time_offset_s]
+        if near:
+            best = detections[min(near, key=lambda j: abs(times[j] - t))]
+            yield meter.update(image, best.centre_px, best.confidence, t)
+        else:
+            yield meter.update(image, (math.nan, math.nan), 0.0, t)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,93 @@
+"""``gaze-robot calibrate-blinks REC`` on a recording written like Capture's: eye video, 2D pupil data, cues."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pupil_plugin.cli import main
+from pupil_plugin.core.blink_profile import load_blink_profile
+from pupil_plugin.recording import RecordingWriter
+from test_eye_synthetic import (BlinkSpec, EyeGeometry, aperture, deliberate_double_blink, pupil_detection,
+                                render_eye)
+
+GEOMETRY = EyeGeometry(size=192, centre=(96.0, 100.0), pupil_radius=15.0, lid_open_row=72.0, lid_closed_row=160.0)
+FPS = 60.0
+
+
+def _write_recording(path, *, cue_as: str, n_cues: int = 8, period: float = 3.0, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    blinks, cues = [], []
+    for k in range(n_cues):
+        t = 1.0 + k * period
+        kind = "blink" if k % 2 == 0 else "double_blink"
+        cues.append((t, kind))
+        start = t + rng.uniform(0.3, 0.6)
+        blinks += [BlinkSpec(start, 0.09, 0.1, 0.12)] if kind == "blink" else list(deliberate_double_blink(start, rng))
+    times = 100.0 + np.arange(0.0, 1.0 + n_cues * period, 1 / FPS)
+    rows = GEOMETRY.lid_row(aperture(times - 100.0, blinks))
+    with RecordingWriter(path, start_time_system_s=1.7e9, start_time_synced_s=100.0) as rec:
+        rec.add_video("eye0", frame_size=(192, 192), fps=FPS)
+        for t, row in zip(times, rows):
+            rec.write_frame("eye0", render_eye(GEOMETRY, row, rng, noise=3.0), float(t))
+            centre, conf = pupil_detection(GEOMETRY, row, rng)
+            rec.append("pupil", {"topic": "pupil.0.2d", "id": 0, "method": "2d c++", "timestamp": float(t),
+                                 "confidence": conf, "norm_pos": [centre[0] / 192, 1 - centre[1] / 192],
+                                 "diameter": 30.0, "ellipse": {"center": list(centre), "axes": [30.0, 30.0],
+                                                               "angle": 0.0}})
+        for t, kind in cues:
+            if cue_as == "annotations":
+                rec.append("annotation", {"topic": f"annotation.{kind}", "label": kind, "timestamp": 100.0 + t,
+                                          "duration": 0.0})
+            else:
+                rec.notify({"subject": "gazerobot.blink_cue", "kind": kind, "timestamp": 100.0 + t, "record": True})
+    return path
+
+
+@pytest.fixture(scope="module")
+def annotated(tmp_path_factory):
+    return _write_recording(tmp_path_factory.mktemp("rec") / "000", cue_as="annotations")
+
+
+def test_writes_a_profile_the_plugin_can_load(annotated, tmp_path, capsys):
+    out = tmp_path / "alice.json"
+    assert main(["calibrate-blinks", str(annotated), "--out", str(out), "--user", "alice", "--quiet"]) == 0
+    profile = load_blink_profile(out)
+    assert profile.user == "alice" and profile.fitted_from == "000"
+    assert 0.03 < profile.openness.shade_threshold < 0.5
+    assert profile.blink.maximum_double_blink_wait_s > profile.blink.minimum_double_blink_wait_s
+    printed = capsys.readouterr().out
+    assert "single 4/4" in printed and "double 4/4" in printed and str(out) in printed
+
+
+def test_cues_from_notifications(tmp_path):
+    rec = _write_recording(tmp_path / "rec", cue_as="notifications", n_cues=6, seed=1)
+    out = tmp_path / "p.json"
+    assert main(["calibrate-blinks", str(rec), "-o", str(out), "--cues", "notifications", "--quiet"]) == 0
+    assert json.loads(out.read_text())["format"] == "gaze-robot-blink-profile"
+
+
+def test_keeps_the_base_profile_settings(annotated, tmp_path):
+    base = tmp_path / "base.json"
+    base.write_text(json.dumps({"gate": {"refractory_s": 4.0}, "openness": {"shade_lowpass_alpha": 0.3}}))
+    out = tmp_path / "p.json"
+    assert main(["calibrate-blinks", str(annotated), "-o", str(out), "--base", str(base), "--quiet"]) == 0
+    profile = load_blink_profile(out)
+    assert profile.gate.refractory_s == 4.0 and profile.openness.shade_lowpass_alpha == 0.3
+
+
+def test_failures_say_why(annotated, tmp_path, capsys):
+    assert main(["calibrate-blinks", str(tmp_path / "nowhere"), "--quiet"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["calibrate-blinks", str(annotated), "--eye", "1", "--quiet"]) == 2
+    assert "no eye video" in capsys.readouterr().err
+    assert main(["calibrate-blinks", str(annotated), "--cues", "notifications", "--quiet"]) == 1
+    assert "no cues found" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"version": 9}')
+    assert main(["calibrate-blinks", str(annotated), "--base", str(bad), "--quiet"]) == 2
+    assert "version" in capsys.readouterr().err
+    assert main(["calibrate-blinks", str(annotated), "--single-label", "beep", "--double-label", "beep2",
+                 "--cues", "annotations", "--quiet"]) == 1

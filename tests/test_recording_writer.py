@@ -90,6 +90,14 @@ def test_info_exists_while_recording(tmp_path):
     assert rec.close().duration_s == 60.5                              # idempotent
 
 
+def test_bad_end_time_leaves_the_recording_open(tmp_path):
+    rec = RecordingWriter(tmp_path / "rec", **START)
+    with pytest.raises(ValueError, match="end_time_synced_s"):
+        rec.close(end_time_synced_s=float("nan"))
+    assert not rec.closed
+    assert rec.close(end_time_synced_s=101.0).duration_s == 1.0
+
+
 def test_an_exception_inside_still_finalises_every_file(tmp_path):
     with pytest.raises(RuntimeError, match="boom"):
         with RecordingWriter(tmp_path / "rec", **START) as rec:

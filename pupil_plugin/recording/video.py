@@ -161,13 +161,15 @@ class VideoReader:
             capture.release()
         damage = []
         n = len(timestamps)
-        if self.video_frame_count != n:
+        if self.video_frame_count <= 0 and n > 0:
+            damage.append(Damage(path.name, f"the container does not say how many frames it has; assuming the "
+                                            f"{n} of {self.timestamps_path.name}"))
+        elif self.video_frame_count != n:
             message = f"{path.name} has {self.video_frame_count} frames but {self.timestamps_path.name} has " \
                       f"{n} timestamps"
             if strict:
                 raise FrameCountMismatchError(message)
-            if self.video_frame_count > 0:
-                n = min(n, self.video_frame_count)
+            n = min(n, self.video_frame_count)
             damage.append(Damage(path.name, f"{message}; using the first {n}"))
         steps = np.diff(timestamps[:n])
         if not np.all(np.isfinite(timestamps[:n])) or np.any(steps <= 0):

@@ -163,8 +163,8 @@ class RecordingWriter:
         """
         if self._closed:
             return self.info
-        self._closed = True
         end = None if end_time_synced_s is None else check_finite(end_time_synced_s, name="end_time_synced_s")
+        self._closed = True
         errors = []
         for writer in [*self._videos.values(), *self._streams.values(), *([self._depth] if self._depth else [])]:
             try:

@@ -10,7 +10,7 @@ import struct
 from ctypes import byref, c_int
 
 import pytest
-from kinova_fake.build import build_fake_library
+from kinova_fake.build import eth_path, usb_path  # noqa: F401 (fixtures)
 
 from robot_daemon.arm import ArmInitError, ArmOperationError, ArmUnavailable
 from robot_daemon.kinova import layouts
@@ -18,16 +18,6 @@ from robot_daemon.kinova.raw import SIGNATURES, error_from_code, load_library
 from robot_daemon.kinova.worker import KinovaSession
 
 OVERRIDE = "kinova-ros-7dof"
-
-
-@pytest.fixture(scope="module")
-def usb_path(tmp_path_factory):
-    return build_fake_library(tmp_path_factory.mktemp("kinova_usb"), "usb")
-
-
-@pytest.fixture(scope="module")
-def eth_path(tmp_path_factory):
-    return build_fake_library(tmp_path_factory.mktemp("kinova_eth"), "ethernet")
 
 
 class Recorder:

@@ -125,7 +125,7 @@ def test_close_leaves_the_arm_stopped_and_reports_failures():
     assert len(failures) == 1 and "1015" in failures[0]
     raw.calls.clear()
     assert session.handle("close") == []
-    assert raw.names() == ["CloseAPI"]
+    assert raw.calls == []  # nothing left to close
 
 
 def test_unknown_op_is_a_bug():

@@ -380,7 +380,7 @@ class KinovaArm:
             self._status, self._detail = MotionStatus.STALLED, progress.detail
         elif goal.last_sent_t is None:
             goal.last_sent_t = t_s
-        elif t_s - goal.last_sent_t >= self._resend_interval_s:
+        elif t_s - goal.last_sent_t >= 0.9 * self._resend_interval_s:  # slack: a 10 Hz loop jitters both ways
             worker.call("resend_goal", {"pose": goal.pose, "speeds": list(goal.speeds)}, timeout_s=self._call_timeout_s)
             goal.last_sent_t = t_s
 

@@ -143,6 +143,7 @@ class KinovaSession:
         self._family = family
         self._semaphore_path = semaphore_path
         self._initialised = False
+        self._api_open = False  # InitAPI was called and CloseAPI not yet
         self._ops: dict[str, Callable[..., Any]] = {
             "start": self.start,
             "quick_status": self.quick_status,
@@ -177,6 +178,7 @@ class KinovaSession:
         problem = semaphore_problem(self._semaphore_path)
         if problem:
             raise ArmInitError(problem)
+        self._api_open = True
         try:
             if self._family == "ethernet":
                 if ethernet is None:
@@ -243,6 +245,9 @@ class KinovaSession:
         return failures + ([failure] if failure else [])
 
     def _close_api_quietly(self) -> str | None:
+        if not self._api_open:
+            return None
+        self._api_open = False
         try:
             self._raw.CloseAPI()
         except ArmError as exc:

@@ -37,3 +37,15 @@ def build_fake_library(directory: Path, family: str = "usb", *, with_comm_layer:
         subprocess.run(common + ["-o", str(directory / comm), str(SOURCE_DIR / "fake_comm_layer.c")],
                        check=True, capture_output=True, timeout=120)
     return library
+
+
+@pytest.fixture(scope="module")
+def usb_path(tmp_path_factory) -> Path:
+    """The fake USB command layer, with its comm layer next to it."""
+    return build_fake_library(tmp_path_factory.mktemp("kinova_usb"), "usb")
+
+
+@pytest.fixture(scope="module")
+def eth_path(tmp_path_factory) -> Path:
+    """The fake Ethernet command layer (``Ethernet_`` symbols), with its comm layer next to it."""
+    return build_fake_library(tmp_path_factory.mktemp("kinova_eth"), "ethernet")

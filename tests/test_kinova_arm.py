@@ -9,7 +9,7 @@ import pytest
 from kinova_fake.fake_raw import HOME_POSE, FakeRaw, LocalWorker, point_fields
 from scipy.spatial.transform import Rotation
 
-from robot_daemon.arm import Arm, ArmInitError, ArmUnavailable, MotionLimits, MotionStatus
+from robot_daemon.arm import Arm, ArmInitError, ArmOperationError, ArmUnavailable, MotionLimits, MotionStatus
 from robot_daemon.kinova.kinova_arm import EthernetSettings, KinovaArm, speeds_for_firmware
 
 CONNECT = ["GetAPIVersion", "InitAPI", "GetDevices", "SetActiveDevice", "GetClientConfigurations",
@@ -380,3 +380,24 @@ def test_options_are_validated():
         EthernetSettings(local_ip="192.168.100.2", robot_port=70000)
     arm = KinovaArm("/x.so", family="ethernet", ethernet=EthernetSettings(local_ip="192.168.100.2"))
     assert arm.backend_name == "kinova-ethernet"
+
+
+def test_a_refused_command_abandons_the_goal_but_keeps_the_arm(rig):
+    rig.raw.codes["SendAdvanceTrajectory"] = [2100]
+    with pytest.raises(ArmOperationError) as info:
+        rig.arm.move_to((0.3, 0.0, 0.4), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    assert (info.value.code, info.value.function) == (2100, "SendAdvanceTrajectory")
+    snapshot = rig.arm.poll(0.0)
+    assert snapshot.healthy and snapshot.status is MotionStatus.STOPPED and "2100" in snapshot.detail
+    rig.arm.move_to((0.3, 0.0, 0.4), (1.0, 0.0, 0.0, 0.0), LIMITS)  # still connected
+    rig.arm.poll(1.0)
+    rig.raw.codes["SendAdvanceTrajectory"] = [9999]  # the re-send is NACKed
+    snapshot = rig.arm.poll(1.1)
+    assert snapshot.healthy and snapshot.status is MotionStatus.STOPPED and "9999" in snapshot.detail
+
+
+def test_a_failing_halt_loses_the_arm(rig):
+    rig.raw.codes["StopControlAPI"] = [9999]
+    with pytest.raises(ArmOperationError):
+        rig.arm.stop()
+    assert not rig.arm.poll(0.0).healthy

@@ -22,7 +22,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from robot_daemon.arm import ArmError, ArmSnapshot, ArmUnavailable, MotionLimits, MotionStatus
+from robot_daemon.arm import ArmError, ArmOperationError, ArmSnapshot, ArmUnavailable, MotionLimits, MotionStatus
 from robot_daemon.kinova import firmware
 from robot_daemon.kinova.client import WorkerProcess
 from robot_daemon.kinova.goal_monitor import GoalMonitor, Verdict
@@ -205,11 +205,14 @@ class KinovaArm:
                 self._status, self._detail = MotionStatus.IDLE, ""
             try:
                 self._read_pose(worker)
-                if self._goal is not None:
-                    self._follow_goal(worker, t_monotonic_s)
-            except ArmError as exc:
+            except ArmError as exc:  # the liveness check failed, whatever the code
                 self._lose(exc)
                 return self._snapshot(t_monotonic_s, healthy=False)
+            if self._goal is not None:
+                try:
+                    self._follow_goal(worker, t_monotonic_s)
+                except ArmError:
+                    pass  # _call abandoned the goal or lost the arm; the snapshot says which
             return self._snapshot(t_monotonic_s)
 
     def move_to(self, position_m, orientation_wxyz, limits: MotionLimits) -> None:
@@ -229,7 +232,8 @@ class KinovaArm:
             if worker.pending is not None:
                 self._ignored_while_homing("goal")
                 return
-            self._call(worker, "send_goal", {"pose": pose, "speeds": list(speeds), "replace": self._fifo_dirty})
+            self._call(worker, "send_goal", {"pose": pose, "speeds": list(speeds), "replace": self._fifo_dirty},
+                       refusable=True)
             self._fifo_dirty = True
             self._goal = _ActiveGoal(pose, speeds, GoalMonitor(position, R))
             self._status, self._detail = MotionStatus.MOVING, ""
@@ -283,7 +287,7 @@ class KinovaArm:
             if worker.pending is not None:
                 self._ignored_while_homing("finger command")
                 return
-            self._call(worker, "set_fingers", {"fingers": values})
+            self._call(worker, "set_fingers", {"fingers": values}, refusable=True)
             self._fifo_dirty = True
             if self._goal is not None:
                 self._goal.last_sent_t = -math.inf  # the finger command erased the goal's points: re-send it
@@ -337,12 +341,25 @@ class KinovaArm:
             raise ArmUnavailable(f"Kinova arm not connected ({self._detail}); cannot {what}")
         return self._worker
 
-    def _call(self, worker, op: str, args: dict | None = None) -> Any:
+    def _call(self, worker, op: str, args: dict | None = None, *, refusable: bool = False) -> Any:
+        """One worker call; a failure loses the arm, except that a ``refusable`` command the arm refused
+        with an error code (worker alive) only abandons the goal: the connection is fine."""
         try:
             return worker.call(op, args, timeout_s=self._call_timeout_s)
+        except ArmOperationError as exc:
+            if refusable and worker.alive:
+                self._abandon_goal(exc)
+            else:
+                self._lose(exc)
+            raise
         except ArmError as exc:
             self._lose(exc)
             raise
+
+    def _abandon_goal(self, exc: ArmError) -> None:
+        self._goal = None
+        self._status, self._detail = MotionStatus.STOPPED, f"command refused: {exc}"
+        log.warning("Kinova command refused: %s", exc)
 
     def _lose(self, exc: ArmError) -> None:
         """Any failure: the arm is treated as stopped and must be reconnected."""
@@ -374,14 +391,14 @@ class KinovaArm:
             self._status, self._detail = MotionStatus.REACHED, ""
         elif progress.verdict is Verdict.STALLED:
             log.warning("Kinova goal abandoned: %s", progress.detail)
-            worker.call("halt", timeout_s=self._call_timeout_s)
+            self._call(worker, "halt")
             self._goal = None
             self._fifo_dirty = False
             self._status, self._detail = MotionStatus.STALLED, progress.detail
         elif goal.last_sent_t is None:
             goal.last_sent_t = t_s
         elif t_s - goal.last_sent_t >= 0.9 * self._resend_interval_s:  # slack: a 10 Hz loop jitters both ways
-            worker.call("resend_goal", {"pose": goal.pose, "speeds": list(goal.speeds)}, timeout_s=self._call_timeout_s)
+            self._call(worker, "resend_goal", {"pose": goal.pose, "speeds": list(goal.speeds)}, refusable=True)
             goal.last_sent_t = t_s
 
     def _snapshot(self, t_s: float, *, healthy: bool = True) -> ArmSnapshot:

@@ -6,7 +6,6 @@ its crash or hang, and kill it.
 
 from __future__ import annotations
 
-import logging
 import os
 import select
 import signal
@@ -20,8 +19,6 @@ from robot_daemon.arm import ArmError, ArmOperationError, ArmTimeout, ArmUnavail
 from robot_daemon.kinova.protocol import FrameDecoder, FrameError, encode_frame, error_from_wire
 
 __all__ = ["WorkerProcess", "describe_exit"]
-
-log = logging.getLogger(__name__)
 
 _PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 _KILL_WAIT_S = 5.0
@@ -195,6 +192,7 @@ class WorkerProcess:
             self._died(op)
         request_id = self._next_id
         self._next_id += 1
+        self._last_call = None  # breadcrumbs are per request
         data = encode_frame({"id": request_id, "op": op, "args": args or {}})
         try:
             view = memoryview(data)
@@ -254,13 +252,11 @@ class WorkerProcess:
     def _timed_out(self, op: str, timeout_s: float):
         pid, where = self.pid, self._where()
         self.kill()
-        log.error("Kinova worker %s did not answer %s within %.1f s%s; killed it", pid, op, timeout_s, where)
         raise ArmTimeout(f"Kinova worker did not answer {op} within {timeout_s:.1f} s{where}; killed it (pid {pid})",
                          function=self._last_call)
 
     def _died(self, op: str):
         pid, where = self.pid, self._where()
         returncode = self._reap(grace_s=1.0)
-        how = describe_exit(returncode)
-        log.error("Kinova worker %s died during %s%s: %s", pid, op, where, how)
-        raise ArmUnavailable(f"Kinova worker died during {op}{where}: {how}", function=self._last_call)
+        raise ArmUnavailable(f"Kinova worker {pid} died during {op}{where}: {describe_exit(returncode)}",
+                             function=self._last_call)

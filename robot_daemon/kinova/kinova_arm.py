@@ -320,7 +320,6 @@ class KinovaArm:
         except BaseException as exc:
             worker.close(timeout_s=self._call_timeout_s)
             self._detail = f"connect failed: {exc}"
-            log.error("Kinova connect failed: %s", exc)
             raise
         self._worker = worker
         self._device = device

@@ -80,10 +80,10 @@ def test_box_group_goal_at_known_place_is_thesis_goal(ws):
     group = ws.group("box")
     assert len(group.markers) >= 3
     np.testing.assert_allclose(group.box_size_m, (0.32, 0.29, 0.16))
-    # The box's known place (scene file): centre (0.40, -0.35, 0.11), group x up, z towards +x.
+    # The box's known place (scene file): centre (0.45, -0.35, 0.11), group x up, z towards +x.
     T_world_group = np.eye(4)
     T_world_group[:3, :3] = np.column_stack([(0, 0, 1), (0, -1, 0), (1, 0, 0)])
-    T_world_group[:3, 3] = (0.40, -0.35, 0.11)
+    T_world_group[:3, 3] = (0.45, -0.35, 0.11)
     T_world_goal = T_world_group @ ws.group_goal("box")
     np.testing.assert_allclose(T_world_goal[:3, 3], (0.3, -0.35, 0.21), atol=1e-12)
     np.testing.assert_allclose(T_world_goal[:3, 2], (1, 0, 0), atol=1e-12)

@@ -37,6 +37,8 @@ __all__ = [
     "default_workspace_path",
     "marker_corners",
     "marker_pose",
+    "read_toml",
+    "TomlChecker",
     "FORMAT_VERSION",
 ]
 
@@ -254,17 +256,22 @@ def load_workspace(path) -> Workspace:
         The file cannot be read.
     """
     path = Path(path)
+    return workspace_from_dict(read_toml(path), source=str(path))
+
+
+def read_toml(path) -> dict:
+    """Parse a TOML file; a syntax error becomes ``ValueError`` naming the file."""
+    path = Path(path)
     with path.open("rb") as f:
         try:
-            data = tomllib.load(f)
+            return tomllib.load(f)
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"{path}: not valid TOML: {exc}") from exc
-    return workspace_from_dict(data, source=str(path))
 
 
 def workspace_from_dict(data: dict, *, source: str = "<memory>") -> Workspace:
     """Validate parsed workspace data (the TOML's tables as dicts) into a :class:`Workspace`."""
-    r = _Reader(source)
+    r = TomlChecker(source)
     r.keys(data, "", required={"format", "dictionary", "marker_size_m"},
            optional={"name", "defaults", "marker", "group"})
     version = data["format"]
@@ -365,8 +372,11 @@ def _frozen(a):
     return a
 
 
-class _Reader:
-    """Validation with error messages that name the file and the key."""
+class TomlChecker:
+    """Checks for values read from one of our TOML files; errors name the file and the key.
+
+    Shared by the workspace loader and the simulator's scene loader so both files fail the same way.
+    """
 
     def __init__(self, source: str):
         self.source = source

@@ -12,7 +12,8 @@ from pupil_plugin.core.gaze_intersection import (
     intersect_gaze_with_depth,
     intersect_gaze_with_full_cloud,
 )
-from pupil_plugin.core.gaze_ray import GazeRay, NoGazeRay, gaze_ray_from_datum, ray_in_world
+from pupil_plugin.core.eye_events import gaze_sample_from_pupil
+from pupil_plugin.core.gaze_ray import GazeRay, NoGazeRay, gaze_ray_from_samples, ray_in_world
 
 CAMERA = CameraIntrinsics.from_fov(848, 480, 69.4, D=[0.05, -0.08, 0.0005, -0.0004, 0.01])
 
@@ -170,35 +171,42 @@ def test_bad_arguments_raise():
 # --- gaze rays from Pupil datums --------------------------------------------------------------------
 
 
+def ray_from(*datums, **kwargs):
+    return gaze_ray_from_samples([gaze_sample_from_pupil(d) for d in datums], **kwargs)
+
+
 def test_monocular_datum_in_millimetres_becomes_metres():
-    datum = {"topic": "gaze.3d.0.", "timestamp": 12.5, "confidence": 0.95,
+    datum = {"topic": "gaze.3d.0.", "timestamp": 12.5, "confidence": 0.95, "norm_pos": [0.5, 0.5],
              "eye_center_3d": [20.0, 15.0, -20.0], "gaze_normal_3d": [0.0, 0.0, 2.0]}
-    ray = gaze_ray_from_datum(datum)
+    ray = ray_from(datum)
     assert ray and np.allclose(ray.origin_m, (0.02, 0.015, -0.02)) and np.allclose(ray.direction, (0, 0, 1))
 
 
 def test_binocular_datum_is_combined():
-    datum = {"topic": "gaze.3d.01.", "timestamp": 1.0, "confidence": 0.9,
+    datum = {"topic": "gaze.3d.01.", "timestamp": 1.0, "confidence": 0.9, "norm_pos": [0.5, 0.5],
              "eye_centers_3d": {"0": [20.0, 15.0, -20.0], "1": [-40.0, 15.0, -20.0]},
              "gaze_normals_3d": {"0": [-0.01, 0.0, 1.0], "1": [0.02, 0.0, 1.0]}}
-    ray = gaze_ray_from_datum(datum)
+    ray = ray_from(datum)
     assert ray and np.allclose(ray.origin_m, (-0.01, 0.015, -0.02))
     assert np.isclose(np.linalg.norm(ray.direction), 1.0) and ray.direction[0] > 0
 
 
-@pytest.mark.parametrize("datum, reason", [
-    ("gaze", "dict"),
-    ({"timestamp": "x", "confidence": 1.0}, "timestamp"),
-    ({"timestamp": 1.0, "confidence": 0.2, "eye_center_3d": [0, 0, 0], "gaze_normal_3d": [0, 0, 1]}, "confidence"),
-    ({"timestamp": 1.0, "confidence": 0.9, "norm_pos": [0.5, 0.5]}, "2D"),
-    ({"timestamp": 1.0, "confidence": 0.9, "eye_center_3d": [0, 0, np.nan], "gaze_normal_3d": [0, 0, 1]}, "non-finite"),
-    ({"timestamp": 1.0, "confidence": 0.9, "eye_center_3d": [0, 0, 0], "gaze_normal_3d": [0, 0, 0]}, "zero"),
-    ({"timestamp": 1.0, "confidence": 0.9, "eye_centers_3d": {"0": [0, 0, 0]},
-      "gaze_normals_3d": {"0": [0, 0, 1]}}, "missing"),
-])
-def test_bad_datums_give_a_reason(datum, reason):
-    ray = gaze_ray_from_datum(datum)
-    assert isinstance(ray, NoGazeRay) and not ray and reason in ray.reason
+def test_samples_are_confidence_weighted_and_low_confidence_dropped():
+    base = {"topic": "gaze.3d.0.", "norm_pos": [0.5, 0.5], "eye_center_3d": [0.0, 0.0, 0.0]}
+    a = {**base, "timestamp": 1.0, "confidence": 0.9, "gaze_normal_3d": [0.1, 0.0, 1.0]}
+    b = {**base, "timestamp": 1.01, "confidence": 0.9, "gaze_normal_3d": [-0.1, 0.0, 1.0]}
+    blink = {**base, "timestamp": 1.02, "confidence": 0.1, "gaze_normal_3d": [1.0, 0.0, 0.0]}
+    ray = ray_from(a, b, blink)
+    assert ray and np.allclose(ray.direction, (0, 0, 1)) and np.isclose(ray.t_pupil_s, 1.005)
+    refused = ray_from(blink)
+    assert not refused and "confidence" in refused.reason
+
+
+def test_rays_need_3d_gaze():
+    two_d = {"topic": "gaze.2d.0.", "timestamp": 1.0, "confidence": 0.9, "norm_pos": [0.5, 0.5]}
+    ray = ray_from(two_d)
+    assert isinstance(ray, NoGazeRay) and "2D" in ray.reason
+    assert not gaze_ray_from_samples([])
 
 
 def test_ray_in_world_applies_the_headset_pose():

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from pupil_plugin.core.camera import CameraIntrinsics
+from pupil_plugin.core.depth_correction import DepthCorrection
 from pupil_plugin.core.depth_noise_model import depth_std_m
 from pupil_plugin.core.gaze_ray import GazeRay
 
@@ -313,7 +314,8 @@ def _planarity_problem(points, centroid, eigenvalues, eigenvectors, normal, ray,
 
 
 def intersect_gaze_with_depth(ray: GazeRay, depth_m, intrinsics: CameraIntrinsics,
-                              params: IntersectionParams = IntersectionParams()) -> Intersection | NoIntersection:
+                              params: IntersectionParams = IntersectionParams(), *,
+                              correction: DepthCorrection | None = None) -> Intersection | NoIntersection:
     """Intersect a camera-frame gaze ray with a metric depth image aligned to ``intrinsics``' image.
 
     Parameters
@@ -324,6 +326,8 @@ def intersect_gaze_with_depth(ray: GazeRay, depth_m, intrinsics: CameraIntrinsic
         Depth along the optical axis in metres; 0 or NaN where invalid.
     intrinsics : CameraIntrinsics
         Of the image the depth is aligned to (H, W must match).
+    correction : DepthCorrection, optional
+        Depth bias correction (thesis Eq. 4.1) applied to the depth values used; None = depth is already correct.
     """
     depth = _check_inputs(ray, depth_m, intrinsics)
     band = _band_pixels(ray, intrinsics, params)
@@ -334,14 +338,19 @@ def intersect_gaze_with_depth(ray: GazeRay, depth_m, intrinsics: CameraIntrinsic
     if not np.any(valid):
         return NoIntersection("no valid depth near the gaze ray")
     band, z = band[valid], z[valid]
+    if correction is not None:
+        z = correction.apply(z)
     points = pixel_rays(intrinsics).reshape(-1, 3)[band] * z[:, None]
     return _select_and_fit(ray, points, params)
 
 
 def intersect_gaze_with_full_cloud(ray: GazeRay, depth_m, intrinsics: CameraIntrinsics,
-                                   params: IntersectionParams = IntersectionParams()) -> Intersection | NoIntersection:
+                                   params: IntersectionParams = IntersectionParams(), *,
+                                   correction: DepthCorrection | None = None) -> Intersection | NoIntersection:
     """The thesis's computation: Eq. 5.1 over every point of the cloud. Reference and benchmark baseline."""
     depth = _check_inputs(ray, depth_m, intrinsics).reshape(-1).astype(np.float64)
+    if correction is not None:
+        depth = correction.apply(depth)
     valid = np.isfinite(depth) & (depth > 0)
     if not np.any(valid):
         return NoIntersection("no valid depth in the image")

@@ -1,21 +1,22 @@
-"""The gaze ray in metres from Pupil's 3D gaze datums (world-camera frame), and into the world frame.
+"""The gaze ray in metres, world-camera frame, from Pupil's 3D gaze — and into the world frame.
 
-Pupil gives ``eye_center_3d`` and ``gaze_normal_3d`` in **millimetres** in the world-camera frame
-(monocular topics ``gaze.3d.0.`` / ``gaze.3d.1.``), or per-eye dicts keyed ``"0"`` / ``"1"`` for binocular
-``gaze.3d.01.`` datums. Binocular rays are combined into one cyclopean ray: origin at the mean eye
-centre, direction the mean of the two unit normals. Vergence depth (``gaze_point_3d``) is ignored on
-purpose — it is far noisier than the depth camera the ray is intersected with.
+Pupil gives ``eye_center_3d`` and ``gaze_normal_3d`` in millimetres in the world-camera frame; the edge
+parser (``eye_events.gaze_sample_from_pupil``) turns them into metres and a unit normal, combining the
+two eyes of a binocular datum into the cyclopean ray. Vergence depth (``gaze_point_3d``) is ignored on
+purpose: it is far noisier than the depth camera the ray is intersected with.
+
+Per world frame the pipeline intersects one ray: the confidence-weighted mean of the confident gaze
+samples since the previous frame (several per frame at 120–200 Hz), which also averages their noise.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GazeRay", "NoGazeRay", "gaze_ray_from_datum", "ray_in_world"]
-
-_MM_PER_M = 1000.0
+__all__ = ["GazeRay", "NoGazeRay", "gaze_ray_from_samples", "ray_in_world"]
 
 
 @dataclass(frozen=True)
@@ -44,64 +45,32 @@ class NoGazeRay:
         return False
 
 
-def _vector(datum: dict, key: str, sub: str | None = None):
-    value = datum.get(key)
-    if sub is not None:
-        if not isinstance(value, dict) or sub not in value:
-            return None
-        value = value[sub]
-    try:
-        v = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        return None
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        return None
-    return v
+def gaze_ray_from_samples(samples: Sequence, *, min_confidence: float = 0.6) -> GazeRay | NoGazeRay:
+    """One camera-frame ray from gaze samples (``eye_events.GazeSample``): the confident ones, averaged.
 
-
-def gaze_ray_from_datum(datum: dict, *, min_confidence: float = 0.6) -> GazeRay | NoGazeRay:
-    """The gaze ray (camera frame, metres) of one Pupil 3D gaze datum, or why there is none.
-
-    Parameters
-    ----------
-    datum : dict
-        A Pupil gaze datum (as decoded from msgpack or from ``events["gaze"]``).
-    min_confidence : float
-        Datums below this confidence give ``NoGazeRay`` (Pupil Capture's own default is 0.6).
+    The origin is the confidence-weighted mean eye centre, the direction the normalised weighted mean of
+    the unit gaze normals, the time the weighted mean time.
     """
-    if not isinstance(datum, dict):
-        return NoGazeRay(f"gaze datum must be a dict, got {type(datum).__name__}")
-    t = datum.get("timestamp")
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not np.isfinite(t):
-        return NoGazeRay(f"gaze datum has no valid timestamp ({t!r})")
-    confidence = datum.get("confidence")
-    if isinstance(confidence, bool) or not isinstance(confidence, (int, float)) or not np.isfinite(confidence):
-        return NoGazeRay(f"gaze datum has no valid confidence ({confidence!r})", float(t))
-    if confidence < min_confidence:
-        return NoGazeRay(f"gaze confidence {confidence:.2f} below {min_confidence:.2f}", float(t))
-
-    if "eye_center_3d" in datum or "gaze_normal_3d" in datum:
-        centers = [_vector(datum, "eye_center_3d")]
-        normals = [_vector(datum, "gaze_normal_3d")]
-    elif "eye_centers_3d" in datum or "gaze_normals_3d" in datum:
-        centers = [_vector(datum, "eye_centers_3d", eye) for eye in ("0", "1")]
-        normals = [_vector(datum, "gaze_normals_3d", eye) for eye in ("0", "1")]
-    else:
-        return NoGazeRay("gaze datum carries no 3D eye centre / gaze normal (2D gaze mapping?)", float(t))
-    if any(c is None for c in centers) or any(n is None for n in normals):
-        return NoGazeRay("gaze datum has a missing or non-finite eye centre or gaze normal", float(t))
-    unit_normals = []
-    for n in normals:
-        norm = np.linalg.norm(n)
-        if norm < 1e-9:
-            return NoGazeRay("gaze normal is zero", float(t))
-        unit_normals.append(n / norm)
-    direction = np.mean(unit_normals, axis=0)
+    if not samples:
+        return NoGazeRay("no gaze samples")
+    with_3d = [s for s in samples if s.gaze_normal is not None and s.eye_center_m is not None]
+    if not with_3d:
+        return NoGazeRay("gaze has no 3D eye centre / gaze normal (2D gaze mapping?)", samples[-1].t_pupil_s)
+    confident = [s for s in with_3d if s.confidence >= min_confidence]
+    if not confident:
+        best = max(s.confidence for s in with_3d)
+        return NoGazeRay(f"gaze confidence {best:.2f} below {min_confidence:.2f}", with_3d[-1].t_pupil_s)
+    weights = np.array([s.confidence for s in confident])
+    normals = np.array([s.gaze_normal for s in confident], dtype=np.float64)
+    centres = np.array([s.eye_center_m for s in confident], dtype=np.float64)
+    times = np.array([s.t_pupil_s for s in confident], dtype=np.float64)
+    direction = weights @ normals
     norm = np.linalg.norm(direction)
-    if norm < 1e-6:
-        return NoGazeRay("binocular gaze normals point in opposite directions", float(t))
-    origin_m = np.mean(centers, axis=0) / _MM_PER_M
-    return GazeRay(origin_m=origin_m, direction=direction / norm, t_pupil_s=float(t), confidence=float(confidence))
+    if norm < 1e-6 * weights.sum():
+        return NoGazeRay("gaze normals cancel out", float(times[-1]))
+    w = weights / weights.sum()
+    return GazeRay(origin_m=w @ centres, direction=direction / norm, t_pupil_s=float(w @ times),
+                   confidence=float(weights.mean()))
 
 
 def ray_in_world(ray_camera: GazeRay, T_world_camera: np.ndarray) -> GazeRay:

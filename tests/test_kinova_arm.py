@@ -15,6 +15,7 @@ from robot_daemon.kinova.kinova_arm import EthernetSettings, KinovaArm, speeds_f
 CONNECT = ["GetAPIVersion", "InitAPI", "GetDevices", "SetActiveDevice", "GetClientConfigurations",
            "StartControlAPI", "StopControlAPI", "EraseAllTrajectories", "StartControlAPI", "GetQuickStatus"]
 HALT = ["StopControlAPI", "EraseAllTrajectories", "StartControlAPI"]
+HOME = ["GetQuickStatus", "StopControlAPI", "EraseAllTrajectories", "StartControlAPI", "MoveHome"]
 LIMITS = MotionLimits(max_speed_m_s=0.1, max_angular_speed_rad_s=0.6)
 
 
@@ -24,6 +25,7 @@ class Rig:
     def __init__(self, raw: FakeRaw | None = None, **arm_options):
         self.raw = raw or FakeRaw()
         self.workers: list[LocalWorker] = []
+        arm_options.setdefault("home_settle_s", 0.0)
         self.arm = KinovaArm("/unused/USBCommandLayerUbuntu.so", worker_factory=self._new_worker, **arm_options)
 
     def _new_worker(self):
@@ -72,7 +74,7 @@ def test_connect_of_a_homed_arm_does_not_move_it():
 def test_connect_homes_an_arm_that_is_not_homed_with_the_long_timeout():
     rig = Rig(FakeRaw(retract_type=5), home_timeout_s=60.0, call_timeout_s=1.5)
     rig.arm.connect()
-    assert rig.raw.names() == CONNECT + ["MoveHome", "GetCartesianPosition"]
+    assert rig.raw.names() == CONNECT + HOME + ["GetCartesianPosition"]
     timeouts = dict(rig.workers[0].timeouts)
     assert timeouts["move_home"] == 60.0 and timeouts["read_pose"] == 1.5
 
@@ -262,7 +264,7 @@ def test_home_runs_move_home_without_blocking_and_ignores_goals_meanwhile(rig):
     rig.raw.pose = [0.4, 0.0, 0.3, 0.0, 0.0, 0.0]
     mark = rig.mark
     rig.arm.home()
-    assert rig.calls_since(mark) == HALT
+    assert rig.calls_since(mark) == []  # it all happens in the worker, which MoveHome blocks
     worker = rig.workers[-1]
     assert worker.pending == "move_home" and dict(worker.timeouts)["move_home"] == 60.0
     assert rig.arm.poll(1.0).status is MotionStatus.HOMING
@@ -270,11 +272,11 @@ def test_home_runs_move_home_without_blocking_and_ignores_goals_meanwhile(rig):
     rig.arm.set_fingers((100.0, 100.0, 100.0))
     snapshot = rig.arm.poll(2.0)
     assert snapshot.status is MotionStatus.HOMING and "homing in progress" in snapshot.detail
-    assert rig.calls_since(mark) == HALT  # nothing reached the library while MoveHome blocks the worker
+    assert rig.calls_since(mark) == []  # nothing else may reach the library while MoveHome blocks the worker
     worker.release()
     snapshot = rig.arm.poll(3.0)
     assert snapshot.status is MotionStatus.IDLE and snapshot.healthy
-    assert rig.calls_since(mark) == HALT + ["MoveHome", "GetCartesianPosition"]
+    assert rig.calls_since(mark) == HOME + ["GetCartesianPosition"]
     np.testing.assert_allclose(snapshot.position_m, HOME_POSE[:3], atol=1e-6)
 
 
@@ -374,6 +376,8 @@ def test_options_are_validated():
         KinovaArm("/x.so", family="ethernet")
     with pytest.raises(ValueError, match="call_timeout_s"):
         KinovaArm("/x.so", call_timeout_s=0.0)
+    with pytest.raises(ValueError, match="home_settle_s"):
+        KinovaArm("/x.so", home_settle_s=-1.0)
     with pytest.raises(ValueError, match="local_ip"):
         EthernetSettings(local_ip="192.168.100.300")
     with pytest.raises(ValueError, match="robot_port"):
@@ -401,3 +405,13 @@ def test_a_failing_halt_loses_the_arm(rig):
     with pytest.raises(ArmOperationError):
         rig.arm.stop()
     assert not rig.arm.poll(0.0).healthy
+
+
+def test_home_on_a_vanished_arm_is_reported_at_the_next_poll(rig):
+    """MoveHome never returns without an arm; the getter before it turns that into a prompt error."""
+    rig.raw.codes["GetQuickStatus"] = [1015]
+    rig.arm.home()
+    rig.workers[-1].release()
+    snapshot = rig.arm.poll(1.0)
+    assert not snapshot.healthy and "1015" in snapshot.detail
+    assert "MoveHome" not in rig.raw.names()

@@ -50,6 +50,7 @@ def names(entries) -> list[str]:
 def make_arm(path, **options) -> KinovaArm:
     options.setdefault("layout_override", OVERRIDE)
     options.setdefault("startup_timeout_s", 60.0)
+    options.setdefault("home_settle_s", 0.0)
     return KinovaArm(path, **options)
 
 
@@ -68,7 +69,8 @@ def test_end_to_end_connect_home_move_close(usb_path, log, monkeypatch):
     monkeypatch.setenv("KINOVA_FAKE_RETRACT_TYPE", "5")
     arm = make_arm(usb_path)
     arm.connect()  # succeeds only because the worker's LD_LIBRARY_PATH lets InitAPI dlopen the comm layer
-    assert names(log())[:11] == START + ["MoveHome"]
+    assert names(log())[:15] == START + ["GetQuickStatus", "StopControlAPI", "EraseAllTrajectories",
+                                         "StartControlAPI", "MoveHome"]
     arm.move_to((0.3, -0.2, 0.45), (1.0, 0.0, 0.0, 0.0), LIMITS)
     snapshot = poll_until(arm, MotionStatus.REACHED)
     assert snapshot.healthy and snapshot.status is MotionStatus.REACHED

@@ -205,6 +205,19 @@ def test_init_fingers_returns_to_cartesian_control_and_halt_is_stop_erase_start(
                            "StartControlAPI"]
 
 
+def test_move_home_checks_liveness_stops_settles_and_homes():
+    session, raw = started()
+    session.handle("move_home", {"settle_s": 0.0})
+    assert raw.names() == ["GetQuickStatus", "StopControlAPI", "EraseAllTrajectories", "StartControlAPI", "MoveHome"]
+    raw.calls.clear()
+    raw.codes["GetQuickStatus"] = [1015]
+    with pytest.raises(ArmUnavailable):
+        session.handle("move_home", {"settle_s": 0.0})
+    assert raw.names() == ["GetQuickStatus"]
+    with pytest.raises(ValueError, match="settle_s"):
+        session.handle("move_home", {"settle_s": float("nan")})
+
+
 def test_read_pose_returns_pose_and_fingers():
     session, raw = started()
     raw.pose = [0.5, 0.25, 0.125, 0.5, 1.0, -1.5]

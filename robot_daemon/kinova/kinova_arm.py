@@ -112,6 +112,8 @@ class KinovaArm:
         after power-up). The arm moves.
     init_fingers
         ``InitFingers`` during ``connect()`` (the fingers open fully).
+    home_settle_s
+        Pause between stopping the arm and ``MoveHome`` (kinova-ros waits 1 s).
     call_timeout_s, home_timeout_s, init_fingers_timeout_s, startup_timeout_s
         Deadlines for ordinary calls, ``MoveHome``, ``InitFingers`` and worker start-up + ``InitAPI``.
     resend_interval_s
@@ -122,14 +124,16 @@ class KinovaArm:
 
     def __init__(self, library_path: str | os.PathLike, *, family: str = "usb", serial_prefix: str | None = None,
                  layout_override: str | None = None, ethernet: EthernetSettings | None = None,
-                 home_on_connect: bool = True, init_fingers: bool = False, call_timeout_s: float = 2.0,
-                 home_timeout_s: float = 60.0, init_fingers_timeout_s: float = 20.0, startup_timeout_s: float = 20.0,
+                 home_on_connect: bool = True, init_fingers: bool = False, home_settle_s: float = 1.0,
+                 call_timeout_s: float = 2.0, home_timeout_s: float = 60.0, init_fingers_timeout_s: float = 20.0, startup_timeout_s: float = 20.0,
                  resend_interval_s: float = firmware.RESEND_INTERVAL_S,
                  worker_factory: Callable[[], Any] | None = None):
         if family not in ("usb", "ethernet"):
             raise ValueError(f"family must be 'usb' or 'ethernet', got {family!r}")
         if family == "ethernet" and ethernet is None:
             raise ValueError("family='ethernet' needs ethernet=EthernetSettings(...)")
+        if not (math.isfinite(home_settle_s) and 0.0 <= home_settle_s <= 10.0):
+            raise ValueError(f"home_settle_s must be within 0–10 s, got {home_settle_s!r}")
         for name, value in (("call_timeout_s", call_timeout_s), ("home_timeout_s", home_timeout_s),
                             ("init_fingers_timeout_s", init_fingers_timeout_s),
                             ("startup_timeout_s", startup_timeout_s), ("resend_interval_s", resend_interval_s)):
@@ -143,6 +147,7 @@ class KinovaArm:
         self._init_fingers = init_fingers
         self._call_timeout_s = call_timeout_s
         self._home_timeout_s = home_timeout_s
+        self._home_settle_s = home_settle_s
         self._init_fingers_timeout_s = init_fingers_timeout_s
         self._startup_timeout_s = startup_timeout_s
         self._resend_interval_s = resend_interval_s
@@ -263,16 +268,17 @@ class KinovaArm:
             self._status, self._detail = MotionStatus.STOPPED, "stopped on request"
 
     def home(self) -> None:
-        """Start ``MoveHome`` (it blocks the worker until home; ``poll`` reports HOMING meanwhile)."""
+        """Start homing: stop, settle, ``MoveHome``. It blocks the worker until home; ``poll`` reports
+        HOMING meanwhile (and a lost arm at the next ``poll``)."""
         with self._lock:
             worker = self._require_worker("home")
             if worker.pending is not None:
                 return
-            self._call(worker, "halt")
             self._goal = None
             self._fifo_dirty = False
             try:
-                worker.submit("move_home", timeout_s=self._home_timeout_s)
+                worker.submit("move_home", {"settle_s": self._home_settle_s},
+                              timeout_s=self._home_timeout_s + self._home_settle_s)
             except ArmError as exc:
                 self._lose(exc)
                 raise
@@ -313,7 +319,8 @@ class KinovaArm:
             if home and device["quick_status"]["RetractType"] != _READY_STANDBY:
                 log.info("Kinova arm %s is not homed (RetractType %d): MoveHome", device["serial"],
                          device["quick_status"]["RetractType"])
-                worker.call("move_home", timeout_s=self._home_timeout_s)
+                worker.call("move_home", {"settle_s": self._home_settle_s},
+                            timeout_s=self._home_timeout_s + self._home_settle_s)
             if init_fingers:
                 worker.call("init_fingers", timeout_s=self._init_fingers_timeout_s)
             self._read_pose(worker)

@@ -27,6 +27,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 from ctypes import byref, c_int
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -270,8 +271,20 @@ class KinovaSession:
 
     # --- commands -------------------------------------------------------------------------------------------
 
-    def move_home(self) -> None:
-        """Blocks until the arm is home (the client gives it a long timeout); leaves cartesian control."""
+    def move_home(self, settle_s: float = 1.0) -> None:
+        """GetQuickStatus → StopControlAPI → EraseAllTrajectories → (pause) → StartControlAPI → MoveHome.
+
+        The getter first, because with the arm gone the setters still succeed and ``MoveHome`` never
+        returns. Then kinova-ros ``homeArm()``: stop, let the arm settle, take control, home. Blocks until
+        the arm is home (the client gives it a long timeout); leaves cartesian control.
+        """
+        if not (math.isfinite(settle_s) and 0.0 <= settle_s <= 10.0):
+            raise ValueError(f"settle_s must be within 0–10 s, got {settle_s}")
+        self.quick_status()
+        self._raw.StopControlAPI()
+        self._raw.EraseAllTrajectories()
+        time.sleep(settle_s)
+        self._raw.StartControlAPI()
         self._raw.MoveHome()
 
     def init_fingers(self) -> None:

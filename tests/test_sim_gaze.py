@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from pupil_plugin.core.camera import CameraIntrinsics
-from pupil_plugin.core.gaze_ray import gaze_ray_from_datum, ray_in_world
+from pupil_plugin.core.eye_events import gaze_sample_from_pupil
 from pupil_plugin.simulator.blinks import Blink, closure_at
-from pupil_plugin.simulator.eye_camera import EYE_CENTER_CAMERA_M, EyeCamera
+from pupil_plugin.simulator.eye_camera import EyeCamera
+from pupil_plugin.simulator.head_motion import EYE_CENTER_CAMERA_M
 from pupil_plugin.simulator.gaze import (
     GAZE_DEPTH_MM,
     Fixation,
@@ -44,6 +45,16 @@ def _fixations(rng, *, count=10, seconds=3.0, t0=0.0, calibration_every=None):
     return [Fixation(t0 + i * seconds, t0 + (i + 1) * seconds, p, f"marker:{i}",
                      calibration=0 if calibration_every is None else i // calibration_every)
             for i, p in enumerate(points)]
+
+
+def _world_ray(datum, T_world_camera, *, min_confidence=0.6):
+    """(origin_m, unit direction) of a gaze datum in the world frame, parsed by the pipeline's own edge parser;
+    None for a datum the pipeline would not use."""
+    sample = gaze_sample_from_pupil(datum)
+    if not sample or sample.gaze_normal is None or sample.confidence < min_confidence:
+        return None
+    R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
+    return R @ np.array(sample.eye_center_m) + t, R @ np.array(sample.gaze_normal)
 
 
 def _times(seconds, t0=0.0):
@@ -189,14 +200,14 @@ def test_gaze_datums_read_back_as_rays_that_hit_the_targets():
     for i in range(0, len(gaze), 7):
         if trace.in_saccade[i]:
             continue
-        ray = gaze_ray_from_datum(gaze[i])
-        if not ray:  # a glare-like confidence dip
+        ray = _world_ray(gaze[i], T[i])
+        if ray is None:  # a glare-like confidence dip
             refused += 1
             continue
-        ray_world = ray_in_world(ray, T[i])
+        origin, direction = ray
         target = trace.fixations[trace.fixation_index[i]].target_world_m
-        along = (target - ray_world.origin_m) @ ray_world.direction
-        miss = np.linalg.norm(target - ray_world.point_at(along))
+        along = (target - origin) @ direction
+        miss = np.linalg.norm(target - (origin + along * direction))
         errors.append(miss / along)
     assert refused < 0.02 * len(errors)
     rms_deg = np.degrees(np.sqrt(np.mean(np.square(np.arcsin(errors)))))
@@ -218,7 +229,7 @@ def test_confidence_falls_to_zero_while_the_lid_is_closed():
         assert d3[i]["theta"] == 0.0 and d3[i]["phi"] == 0.0 and d3[i]["model_confidence"] == 0.0
         assert d3[i]["circle_3d"]["normal"] == [0.0, 0.0, 0.0]
         assert gaze[i]["confidence"] == 0.0 and gaze[i]["gaze_normal_3d"] == [0.0, 0.0, 0.0]
-        assert not gaze_ray_from_datum(gaze[i], min_confidence=0.0)
+        assert _world_ray(gaze[i], np.eye(4), min_confidence=0.0) is None
     # Confidence comes down while the lid moves, not only once it is shut.
     closing = (t > blink.t_start_s) & (t < blink.t_closed_s)
     assert conf[closing].min() < 0.5 < conf[closing].max()

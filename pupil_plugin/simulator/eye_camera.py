@@ -30,12 +30,12 @@ import cv2
 import numpy as np
 
 from pupil_plugin.core.camera import CameraIntrinsics
+from pupil_plugin.simulator.head_motion import EYE_CENTER_CAMERA_M
 from shared.geometry import transform_from
 
 __all__ = [
     "EYE_RADIUS_M",
     "IRIS_RADIUS_M",
-    "EYE_CENTER_CAMERA_M",
     "EyeCamera",
     "EyeProjection",
     "visible_fraction",
@@ -45,8 +45,6 @@ __all__ = [
 #: pye3d's eye radius: eye centre (rotation centre) to pupil centre.
 EYE_RADIUS_M = 10.392304845413264e-3
 IRIS_RADIUS_M = 6.0e-3
-#: Pupil's initial eye translations in the world camera frame (mm in Pupil, metres here).
-EYE_CENTER_CAMERA_M = {0: (0.020, 0.015, -0.020), 1: (-0.040, 0.015, -0.020)}
 
 # Focal length as a fraction of the image width: a 192 px frame sees ~36 mm of face at the eye.
 _FOCAL_PER_WIDTH = 140.0 / 192.0

@@ -27,6 +27,7 @@ Metres here; datums are in Pupil's millimetres.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -286,6 +287,17 @@ class PupilObservations:
     normal_eyecam: np.ndarray  #: (N, 3) reported pupil normal (unit or zero)
     confidence_3d: np.ndarray  #: (N,)
     pupil_radius_m: np.ndarray  #: (N,) reported 3D pupil radius (0 when null)
+
+    def __len__(self) -> int:
+        return len(self.confidence_2d)
+
+    def take(self, index) -> "PupilObservations":
+        """The frames ``index`` (a slice or an index array) of every per-frame array."""
+        return PupilObservations(
+            projection=EyeProjection(*(getattr(self.projection, f.name)[index]
+                                       for f in dataclasses.fields(EyeProjection))),
+            **{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self) if f.name != "projection"},
+        )
 
 
 def _segment_centroid_shift(d):

@@ -14,6 +14,7 @@ import sys
 #: name -> (module, one-line help). Add a subcommand by adding a line here.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "calibrate-blinks": ("pupil_plugin.calibrate_blinks_cli", "fit a per-user blink profile from a cued recording"),
+    "simulate": ("pupil_plugin.simulate_cli", "generate a simulated Pupil recording with ground truth"),
 }
 
 

@@ -415,3 +415,11 @@ def test_home_on_a_vanished_arm_is_reported_at_the_next_poll(rig):
     snapshot = rig.arm.poll(1.0)
     assert not snapshot.healthy and "1015" in snapshot.detail
     assert "MoveHome" not in rig.raw.names()
+
+
+def test_a_garbage_pose_from_the_arm_loses_it_instead_of_crashing(rig):
+    rig.arm.move_to((0.6, 0.0, 0.2), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    rig.raw.pose = [0.3, float("nan"), 0.5, 0.0, 0.0, 0.0]
+    snapshot = rig.arm.poll(1.0)
+    assert not snapshot.healthy and "non-finite" in snapshot.detail
+    assert all(np.isfinite(snapshot.position_m)) and all(np.isfinite(snapshot.orientation_wxyz))

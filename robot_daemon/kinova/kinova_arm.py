@@ -386,8 +386,11 @@ class KinovaArm:
 
     def _read_pose(self, worker) -> None:
         reading = worker.call("read_pose", timeout_s=self._call_timeout_s)
-        self._pose = [float(v) for v in reading["pose"]]
-        self._fingers = tuple(float(f) for f in reading["fingers"])
+        pose, fingers = [float(v) for v in reading["pose"]], tuple(float(f) for f in reading["fingers"])
+        if not all(math.isfinite(v) for v in (*pose, *fingers)):
+            raise ArmOperationError(f"GetCartesianPosition returned a non-finite pose {pose}, fingers {fingers}",
+                                    function="GetCartesianPosition")
+        self._pose, self._fingers = pose, fingers
 
     def _follow_goal(self, worker, t_s: float) -> None:
         goal = self._goal

@@ -249,10 +249,10 @@ def joint_limit_violation(q_rad, *, model: Jaco2Model = J2N6S300) -> str:
     """``""`` if ``q_rad`` is inside the joint limits, else a sentence naming the first joint outside."""
     q = check_joint_angles(q_rad)
     for i in np.flatnonzero(model.limited):
-        if q[i] < model.lower_rad[i]:
-            return f"joint {i + 1} at {np.degrees(q[i]):.1f}° is below its limit {np.degrees(model.lower_rad[i]):.0f}°"
-        if q[i] > model.upper_rad[i]:
-            return f"joint {i + 1} at {np.degrees(q[i]):.1f}° is above its limit {np.degrees(model.upper_rad[i]):.0f}°"
+        for side, limit, outside in (("below", model.lower_rad[i], q[i] < model.lower_rad[i]),
+                                     ("above", model.upper_rad[i], q[i] > model.upper_rad[i])):
+            if outside:
+                return f"joint {i + 1} at {np.degrees(q[i]):.1f}° is {side} its limit {np.degrees(limit):.0f}°"
     return ""
 
 

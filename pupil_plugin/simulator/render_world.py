@@ -7,15 +7,16 @@ How (one frame, no per-pixel Python):
 2. Visibility by the painter's algorithm in an exact order for planar faces: face A may be painted over face B
    only if B cannot hide A (A lies wholly on the camera's side of B's plane, or B wholly behind A's); coplanar
    faces (a marker on the table) paint the smaller last. Cycles (intersecting faces) fall back to distance order.
-3. Colour: each face is filled (OpenCV polygon fill, anti-aliased) into an *undistorted* canvas, markers are
-   texture-mapped by a homography (``cv2.warpPerspective`` of a mip level close to their size, so edges are
-   sampled without aliasing), then the canvas is remapped through the lens distortion with maps computed once
-   per camera. Image noise, optional blur.
-4. Depth: the same faces are filled with their ids into a canvas at the depth sensor's angular resolution;
-   1/z is affine in the pixel coordinates on a plane, so depth is three gathers and a division. The depth noise
-   model runs at that resolution (each sample gets its own noise, as each depth pixel does), and one
-   nearest-neighbour remap upsamples and distorts it into the colour image — what ``rs.align`` to colour
-   delivers: metric depth with the colour intrinsics, float32 metres, 0 = invalid.
+3. Colour: each face's outline, its edges sampled every few pixels, is projected *through the lens distortion*
+   and filled (OpenCV polygon fill, anti-aliased), so straight edges bend as the lens bends them and no
+   full-image remap is needed. Markers are texture-mapped by the homography of their distorted corners
+   (``cv2.warpPerspective`` of a mip level at twice their size, box-filtered down), exact at the corners; a
+   marker is too small for the distortion to bend its edges measurably. Image noise, optional blur.
+4. Depth: the same outlines are filled with face ids at the depth sensor's angular resolution; each depth pixel's
+   undistorted viewing ray is precomputed, so its depth on the face's plane is three gathers and a division. The
+   depth noise model runs at that resolution (each sample gets its own noise, as each depth pixel does); a
+   nearest-neighbour upsampling puts it into the colour image — what ``rs.align`` to colour delivers: metric depth
+   with the colour intrinsics, float32 metres, 0 = invalid.
 5. Ground truth: the visible markers and their corner pixels (projected with the distortion model), and on
    request the exact depth and the face id of every colour pixel.
 """
@@ -38,6 +39,7 @@ __all__ = ["MarkerTruth", "RenderedFrame", "WorldRenderer"]
 
 _SUBPIXEL_BITS = 4
 _GUARD_PX = 64
+_EDGE_STEP_PX = 24  # outline sampling: the distortion bends a 24 px chord by far less than a pixel
 _MIP_CELL_PX = (1, 2, 4, 8, 16, 32, 64)
 _MARKER_SUPERSAMPLING = 2
 _PAPER_WHITE, _INK_BLACK = 235, 25
@@ -152,33 +154,23 @@ class WorldRenderer:
     def _prepare_maps(self) -> None:
         c = self.color
         W, H = c.size
-        if c.has_distortion:
-            grid = np.stack(np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), -1)
-            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
-            undistorted = cv2.undistortPoints(grid.reshape(-1, 1, 2), c.K, c.D, None, None, c.K, criteria)
-            undistorted = undistorted.reshape(H, W, 2)
-            u, v = undistorted[..., 0], undistorted[..., 1]
-            self._ox, self._oy = int(np.floor(u.min())) - 2, int(np.floor(v.min())) - 2
-            self._canvas_size = (int(np.ceil(u.max())) - self._ox + 3, int(np.ceil(v.max())) - self._oy + 3)
-        else:
-            u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-            self._ox = self._oy = 0
-            self._canvas_size = (W, H)
-        self._undistorted_u = u.astype(np.float32)
-        self._undistorted_v = v.astype(np.float32)
-        cu, cv = (u - self._ox).astype(np.float32), (v - self._oy).astype(np.float32)
-        self._color_maps = cv2.convertMaps(cu, cv, cv2.CV_16SC2) if c.has_distortion else None
-        self._color_nearest = None  # built on the first truth=True render
-        self._blank_canvas = np.empty((self._canvas_size[1], self._canvas_size[0], 3), np.uint8)
-        self._blank_canvas[:] = _BACKGROUND_BGR
-        s = self._depth_scale
-        cw, ch = self._canvas_size
-        self._depth_canvas_size = (int(np.ceil(cw * s)), int(np.ceil(ch * s)))
-        du, dv = (cu + 0.5) * s - 0.5, (cv + 0.5) * s - 0.5
-        self._depth_map = cv2.convertMaps(du, dv, cv2.CV_16SC2, nninterpolation=True)[0]
-        wd, hd = self._depth_canvas_size
-        self._depth_i = np.arange(wd, dtype=np.float32)[None, :]
-        self._depth_j = np.arange(hd, dtype=np.float32)[:, None]
+        x, y = _normalised(c, _pixel_grid(W, H))
+        self._ray_x, self._ray_y = x.reshape(H, W).astype(np.float32), y.reshape(H, W).astype(np.float32)
+        # the depth sensor's sample grid over the colour image: pixel i covers colour pixels with
+        # floor((u + 0.5) * sx) = i, as cv2.INTER_NEAREST_EXACT upsamples
+        wd, hd = max(1, round(W * self._depth_scale)), max(1, round(H * self._depth_scale))
+        self._depth_size = (wd, hd)
+        self._depth_step = np.array([wd / W, hd / H])
+        centres = (_pixel_grid(wd, hd) + 0.5) / self._depth_step - 0.5
+        x, y = _normalised(c, centres)
+        self._depth_ray_x, self._depth_ray_y = x.reshape(hd, wd).astype(np.float32), y.reshape(hd, wd).astype(np.float32)
+        # guard-banded view frustum in normalised image coordinates
+        border = np.concatenate([[(u, v) for u in (-_GUARD_PX, W - 1 + _GUARD_PX) for v in np.linspace(0, H - 1, 9)],
+                                 [(u, v) for v in (-_GUARD_PX, H - 1 + _GUARD_PX) for u in np.linspace(0, W - 1, 9)]])
+        bx, by = _normalised(c, border)
+        self._frustum = (bx.min(), bx.max(), by.min(), by.max())
+        self._blank = np.empty((H, W, 3), np.uint8)
+        self._blank[:] = _BACKGROUND_BGR
 
     def _prepare_noise(self, std: float) -> None:
         self._noise_pools = None
@@ -222,16 +214,16 @@ class WorldRenderer:
         T_world_camera = check_transform(T_world_camera, name="T_world_camera")
         T_camera_world = invert_transform(T_world_camera)
         faces = self._visible_faces(T_camera_world)
-        canvas, ids = self._paint(faces)
+        outlines = self._outlines(faces)
+        canvas, ids = self._paint(faces, outlines)
         bgr = self._finish_color(canvas)
-        depth_true_low = self._depth_canvas(faces)
-        depth_low = self.depth_noise.apply(depth_true_low, self.rng)
-        depth_m = cv2.remap(depth_low, self._depth_map, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=0)
+        depth_low = self.depth_noise.apply(self._depth_samples(faces, outlines), self.rng)
+        depth_m = cv2.resize(depth_low, self.color.size, interpolation=cv2.INTER_NEAREST_EXACT)
         markers = self._marker_truth(T_camera_world, ids)
         depth_true = face_id = None
         if truth:
-            depth_true, face_id = self._truth(faces, ids)
+            face_id = ids
+            depth_true = self._plane_depth(faces, ids, self._ray_x, self._ray_y)
         return RenderedFrame(bgr, depth_m, T_world_camera.copy(), self.color, markers, depth_true, face_id)
 
     def raycast(self, T_world_camera, origins_camera_m, directions_camera) -> RayHits:
@@ -251,13 +243,16 @@ class WorldRenderer:
     # --- stages ------------------------------------------------------------------------------------
 
     def _visible_faces(self, T_camera_world):
-        """Front-facing faces in view, in painting order: list of (face index, camera-frame polygon (M, 3))."""
+        """Front-facing faces in view, in painting order: (face index, camera-frame polygon (M, 3), normal, d)
+        with the face's plane ``normal · X = d`` in the camera frame."""
         scene = self.scene
         R, t = T_camera_world[:3, :3], T_camera_world[:3, 3]
         V = scene.face_vertices_world_m @ R.T + t  # (F, 4, 3)
         n = scene.face_normals_world @ R.T
         d = np.einsum("fk,fk->f", n, V[:, 0])
-        planes = self._clip_planes()
+        x_lo, x_hi, y_lo, y_hi = self._frustum
+        planes = np.array([[0, 0, 1, -self.near_m], [1, 0, -x_lo, 0], [-1, 0, x_hi, 0], [0, 1, -y_lo, 0],
+                           [0, -1, y_hi, 0]], dtype=np.float64)  # a·X + b >= 0 inside
         inside = np.einsum("pk,fvk->fvp", planes[:, :3], V) + planes[:, 3] >= 0  # (F, 4, P)
         candidates = np.flatnonzero((d < -1e-9) & ~np.any(~inside.any(axis=1), axis=1))
         polygons = {}
@@ -265,50 +260,71 @@ class WorldRenderer:
             polygon = V[f] if inside[f].all() else _clip(V[f], planes)
             if len(polygon) >= 3:
                 polygons[f] = polygon
-        order = _paint_order(list(polygons), V, n, d, {f: self._project(p) for f, p in polygons.items()})
+        order = _paint_order(list(polygons), V, n, d, {f: self._pinhole_px(p) for f, p in polygons.items()})
         return [(f, polygons[f], n[f], d[f]) for f in order]
 
-    def _clip_planes(self) -> np.ndarray:
-        """Guard-banded view frustum as planes ``a·X + b >= 0`` (P, 4), camera frame."""
+    def _pinhole_px(self, points_camera) -> np.ndarray:
+        """Undistorted pixel coordinates (M, 2) of camera-frame points (M, 3) in front of the camera."""
         c = self.color
-        cw, ch = self._canvas_size
-        x_lo = (-_GUARD_PX + self._ox - c.cx) / c.fx
-        x_hi = (cw - 1 + _GUARD_PX + self._ox - c.cx) / c.fx
-        y_lo = (-_GUARD_PX + self._oy - c.cy) / c.fy
-        y_hi = (ch - 1 + _GUARD_PX + self._oy - c.cy) / c.fy
-        return np.array([[0, 0, 1, -self.near_m], [1, 0, -x_lo, 0], [-1, 0, x_hi, 0], [0, 1, -y_lo, 0],
-                         [0, -1, y_hi, 0]], dtype=np.float64)
+        return points_camera[:, :2] / points_camera[:, 2:3] * (c.fx, c.fy) + (c.cx, c.cy)
 
-    def _project(self, points_camera) -> np.ndarray:
-        """Undistorted canvas pixel coordinates (M, 2) of camera-frame points (M, 3) in front of the camera."""
-        c = self.color
-        z = points_camera[:, 2:3]
-        return points_camera[:, :2] / z * (c.fx, c.fy) + (c.cx - self._ox, c.cy - self._oy)
+    def _outlines(self, faces) -> list[tuple[np.ndarray, np.ndarray | None]]:
+        """Each face's boundary in the delivered (distorted) image, (P, 2) pixels with the edges sampled every
+        ``_EDGE_STEP_PX``, and for a marker face the corners (4, 2) of its black square (the texture is placed
+        by those, so they are exact), else None."""
+        points, counts = [], []
+        inner = 1 / (1 + 2 * QUIET_ZONE_CELLS / 6)
+        for f, polygon, _, _ in faces:
+            if self.scene.face_marker_ids[f] >= 0 and len(polygon) == 4:
+                centre = polygon.mean(axis=0)
+                points.append(np.concatenate([polygon, centre + inner * (polygon - centre)]))
+                counts.append(8)
+                continue
+            if not self.color.has_distortion:
+                points.append(polygon)
+                counts.append(len(polygon))
+                continue
+            pixels = self._pinhole_px(polygon)
+            ends = np.roll(polygon, -1, axis=0)
+            lengths = np.linalg.norm(np.roll(pixels, -1, axis=0) - pixels, axis=1)
+            steps = np.clip(np.ceil(lengths / _EDGE_STEP_PX).astype(int), 1, 128)
+            fractions = np.concatenate([np.arange(k) / k for k in steps])
+            starts = np.repeat(np.arange(len(polygon)), steps)
+            points.append(polygon[starts] + (ends[starts] - polygon[starts]) * fractions[:, None])
+            counts.append(len(fractions))
+        if not points:
+            return []
+        pixels = self.color.project(np.concatenate(points))
+        outlines = np.split(pixels, np.cumsum(counts)[:-1])
+        return [(o[:4], o[4:]) if self.scene.face_marker_ids[f] >= 0 and len(o) == 8 else (o, None)
+                for (f, _, _, _), o in zip(faces, outlines)]
 
-    def _paint(self, faces):
-        canvas = self._blank_canvas.copy()
+    def _paint(self, faces, outlines):
+        canvas = self._blank.copy()
         ids = np.zeros(canvas.shape[:2], np.uint8)
         scale = 1 << _SUBPIXEL_BITS
-        for f, polygon, _, _ in faces:
-            pixels = self._project(polygon)
-            points = np.round(pixels * scale).astype(np.int32)
-            cv2.fillConvexPoly(canvas, points, self._face_bgr[f].tolist(), cv2.LINE_AA, _SUBPIXEL_BITS)
-            cv2.fillConvexPoly(ids, points, int(f) + 1, cv2.LINE_8, _SUBPIXEL_BITS)
-            marker_id = int(self.scene.face_marker_ids[f])
-            if marker_id >= 0 and len(polygon) == 4:
-                self._paint_marker(canvas, ids, f, marker_id, pixels)
+        for (f, _, _, _), (outline, square) in zip(faces, outlines):
+            points = [np.round(outline * scale).astype(np.int32)]
+            cv2.fillPoly(canvas, points, self._face_bgr[f].tolist(), cv2.LINE_AA, _SUBPIXEL_BITS)
+            cv2.fillPoly(ids, points, int(f) + 1, cv2.LINE_8, _SUBPIXEL_BITS)
+            if square is not None:
+                self._paint_marker(canvas, ids, f, int(self.scene.face_marker_ids[f]), outline, square)
         return canvas, ids
 
-    def _paint_marker(self, canvas, ids, face, marker_id, pixels) -> None:
-        aruco_order = pixels[[3, 2, 1, 0]]  # CCW face vertices -> TL, TR, BR, BL
+    def _paint_marker(self, canvas, ids, face, marker_id, pixels, square_pixels) -> None:
+        """Texture a marker face: ``pixels`` (4, 2) its outline, ``square_pixels`` (4, 2) its black square's
+        corners (both in face order, counter-clockwise from the bottom-left)."""
+        aruco_order = square_pixels[[3, 2, 1, 0]]  # CCW face vertices -> TL, TR, BR, BL
         edges = aruco_order - aruco_order[[3, 0, 1, 2]]
         side = float(np.sqrt(np.max(np.einsum("ij,ij->i", edges, edges))))
-        texture = self._texture(marker_id, _MARKER_SUPERSAMPLING * side)
+        texture = self._texture(marker_id, _MARKER_SUPERSAMPLING * side * (1 + 2 * QUIET_ZONE_CELLS / 6))
         S = texture.shape[0]
-        source = np.array([[-0.5, -0.5], [S - 0.5, -0.5], [S - 0.5, S - 0.5], [-0.5, S - 0.5]], np.float32)
-        ch, cw = ids.shape
+        lo = S * QUIET_ZONE_CELLS / (6 + 2 * QUIET_ZONE_CELLS) - 0.5  # the black square's edges in texture pixels
+        hi = S - 1 - lo
+        source = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
+        h, w = ids.shape
         x0, y0 = max(0, int(np.floor(pixels[:, 0].min()))), max(0, int(np.floor(pixels[:, 1].min())))
-        x1, y1 = min(cw, int(np.ceil(pixels[:, 0].max())) + 1), min(ch, int(np.ceil(pixels[:, 1].max())) + 1)
+        x1, y1 = min(w, int(np.ceil(pixels[:, 0].max())) + 1), min(h, int(np.ceil(pixels[:, 1].max())) + 1)
         if x1 <= x0 or y1 <= y0:
             return
         # Warp at k x the resolution and box-filter down: pixel o of the patch covers supersamples k*o .. k*o+k-1,
@@ -323,11 +339,7 @@ class WorldRenderer:
         mine = cv2.compare(ids[y0:y1, x0:x1], face + 1, cv2.CMP_EQ)
         cv2.copyTo(patch, mine, canvas[y0:y1, x0:x1])
 
-    def _finish_color(self, canvas) -> np.ndarray:
-        if self._color_maps is not None:
-            bgr = cv2.remap(canvas, *self._color_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        else:
-            bgr = canvas
+    def _finish_color(self, bgr) -> np.ndarray:
         if self.blur_sigma_px > 0:
             bgr = cv2.GaussianBlur(bgr, (0, 0), self.blur_sigma_px)
         if self._noise_pools is not None:
@@ -337,79 +349,74 @@ class WorldRenderer:
             bgr = cv2.subtract(cv2.add(bgr, positive), negative)
         return bgr
 
-    def _plane_coefficients(self, faces, *, alpha_x, beta_x, alpha_y, beta_y):
-        """Per face id, 1/z = A·i + B·j + C on a pixel grid with x̃ = alpha_x·i + beta_x, ỹ = alpha_y·j + beta_y."""
-        A, B, C = (np.zeros(256, np.float32) for _ in range(3))
-        for f, _, n, d in faces:
-            A[f + 1] = n[0] * alpha_x / d
-            B[f + 1] = n[1] * alpha_y / d
-            C[f + 1] = (n[0] * beta_x + n[1] * beta_y + n[2]) / d
-        return A, B, C
-
-    def _depth_canvas(self, faces) -> np.ndarray:
-        """True depth (hd, wd) float32 at the depth sensor's resolution over the undistorted canvas, 0 = nothing."""
-        c, s = self.color, self._depth_scale
-        wd, hd = self._depth_canvas_size
+    def _depth_samples(self, faces, outlines) -> np.ndarray:
+        """True depth (hd, wd) float32 on the depth sensor's sample grid over the colour image, 0 = nothing."""
+        wd, hd = self._depth_size
         ids = np.zeros((hd, wd), np.uint8)
         scale = 1 << _SUBPIXEL_BITS
-        for f, polygon, _, _ in faces:
-            pixels = (self._project(polygon) + 0.5) * s - 0.5
-            cv2.fillConvexPoly(ids, np.round(pixels * scale).astype(np.int32), int(f) + 1, cv2.LINE_8,
-                               _SUBPIXEL_BITS)
-        A, B, C = self._plane_coefficients(
-            faces, alpha_x=1 / (s * c.fx), beta_x=(0.5 / s - 0.5 + self._ox - c.cx) / c.fx,
-            alpha_y=1 / (s * c.fy), beta_y=(0.5 / s - 0.5 + self._oy - c.cy) / c.fy)
-        inverse = np.take(A, ids) * self._depth_i + np.take(B, ids) * self._depth_j + np.take(C, ids)
+        for (f, _, _, _), (outline, _) in zip(faces, outlines):
+            samples = (outline + 0.5) * self._depth_step - 0.5
+            cv2.fillPoly(ids, [np.round(samples * scale).astype(np.int32)], int(f) + 1, cv2.LINE_8, _SUBPIXEL_BITS)
+        return self._plane_depth(faces, ids, self._depth_ray_x, self._depth_ray_y)
+
+    @staticmethod
+    def _plane_depth(faces, ids, ray_x, ray_y) -> np.ndarray:
+        """Depth (H, W) float32 where each pixel's ray (x̃, ỹ, 1) meets the plane of its face; 0 = no face."""
+        # on the plane n·X = d, a point z·(x̃, ỹ, 1) has 1/z = (n_x x̃ + n_y ỹ + n_z) / d
+        A, B, C = (np.zeros(256, np.float32) for _ in range(3))
+        for f, _, n, d in faces:
+            A[f + 1], B[f + 1], C[f + 1] = n[0] / d, n[1] / d, n[2] / d
+        inverse = np.take(A, ids) * ray_x
+        inverse += np.take(B, ids) * ray_y
+        inverse += np.take(C, ids)
         depth = np.zeros_like(inverse)
         np.divide(1.0, inverse, out=depth, where=inverse > 0)
         return depth
 
-    def _truth(self, faces, ids):
-        if self._color_nearest is None:
-            cu, cv = self._undistorted_u - self._ox, self._undistorted_v - self._oy
-            self._color_nearest = cv2.convertMaps(cu, cv, cv2.CV_16SC2, nninterpolation=True)[0]
-        face_id = cv2.remap(ids, self._color_nearest, None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
-                            borderValue=0)
-        c = self.color
-        A, B, C = self._plane_coefficients(faces, alpha_x=1 / c.fx, beta_x=-c.cx / c.fx, alpha_y=1 / c.fy,
-                                           beta_y=-c.cy / c.fy)
-        inverse = np.take(A, face_id) * self._undistorted_u + np.take(B, face_id) * self._undistorted_v
-        inverse += np.take(C, face_id)
-        depth = np.zeros_like(inverse)
-        np.divide(1.0, inverse, out=depth, where=inverse > 0)
-        return depth, face_id
-
     def _marker_truth(self, T_camera_world, ids) -> MarkerTruth:
+        none = MarkerTruth(np.zeros(0, np.int64), np.zeros((0, 4, 2)))
         marker_ids, corners_world = self.scene.marker_corners_world()
         if len(marker_ids) == 0:
-            return MarkerTruth(np.zeros(0, np.int64), np.zeros((0, 4, 2)))
+            return none
         corners = corners_world @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]  # (N, 4, 3)
         centres = corners.mean(axis=1)
         normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 0] - corners[:, 3])  # right x up
         facing = np.einsum("nk,nk->n", normals, centres) < 0
-        in_front = np.all(corners[..., 2] > self.near_m, axis=1)
-        keep = np.flatnonzero(facing & in_front)
+        keep = np.flatnonzero(facing & np.all(corners[..., 2] > self.near_m, axis=1))
         if keep.size == 0:
-            return MarkerTruth(np.zeros(0, np.int64), np.zeros((0, 4, 2)))
-        pixels = self.color.project(corners[keep].reshape(-1, 3)).reshape(-1, 4, 2)
+            return none
+        # the corners, then probes of the face: its centre and points near each corner of the black square
+        probes = centres[keep, None, :] + 0.8 * (corners[keep] - centres[keep, None, :])
+        points = np.concatenate([corners[keep], centres[keep, None, :], probes], axis=1)  # (K, 9, 3)
+        pixels = self.color.project(points.reshape(-1, 3)).reshape(-1, 9, 2)
         W, H = self.color.size
         inside = np.all((pixels[..., 0] >= 0) & (pixels[..., 0] <= W - 1) & (pixels[..., 1] >= 0)
                         & (pixels[..., 1] <= H - 1), axis=1)
-        # not hidden: the centre and points near each corner of the black square show the marker's face
-        probes = centres[keep, None, :] + 0.8 * (corners[keep] - centres[keep, None, :])
-        probes = np.concatenate([centres[keep, None, :], probes], axis=1)  # (K, 5, 3)
-        probe_px = np.rint(self._project(probes.reshape(-1, 3))).astype(np.int64).reshape(-1, 5, 2)
-        ch, cw = ids.shape
-        on_canvas = np.all((probe_px[..., 0] >= 0) & (probe_px[..., 0] < cw) & (probe_px[..., 1] >= 0)
-                           & (probe_px[..., 1] < ch), axis=1)
-        probe_px = np.clip(probe_px, 0, (cw - 1, ch - 1))
+        probe_px = np.clip(np.rint(pixels[:, 4:]).astype(np.int64), 0, (W - 1, H - 1))
         seen = ids[probe_px[..., 1], probe_px[..., 0]].astype(np.int64) - 1
         expected = np.array([self._marker_face[int(m)] for m in marker_ids[keep]])
-        visible = inside & on_canvas & np.all(seen == expected[:, None], axis=1)
-        return MarkerTruth(marker_ids[keep][visible], pixels[visible])
+        visible = inside & np.all(seen == expected[:, None], axis=1)
+        return MarkerTruth(marker_ids[keep][visible], pixels[visible, :4])
 
 
 # --- geometry helpers ----------------------------------------------------------------------------
+
+
+def _pixel_grid(width: int, height: int) -> np.ndarray:
+    """Pixel coordinates (height * width, 2), row by row."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    return np.column_stack([u.ravel(), v.ravel()])
+
+
+def _normalised(camera: CameraIntrinsics, pixels) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted normalised image coordinates (x̃, ỹ) (the ray (x̃, ỹ, 1)) of delivered pixels (N, 2)."""
+    if camera.has_distortion:
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+        xy = cv2.undistortPoints(pixels.reshape(-1, 1, 2), camera.K, camera.D, None, None, None, criteria)
+        xy = xy.reshape(-1, 2)
+    else:
+        xy = (pixels - (camera.cx, camera.cy)) / (camera.fx, camera.fy)
+    return xy[:, 0], xy[:, 1]
 
 
 def _clip(polygon, planes) -> np.ndarray:

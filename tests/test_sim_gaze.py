@@ -301,3 +301,15 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError):
         gaze_datums(cam, [{}], world_intrinsics="intrinsics")
     assert gaze_datums(cam, [], WORLD) == []
+
+
+def test_datums_built_in_chunks_equal_the_datums_built_at_once():
+    cam, trace, obs, d2, d3, gaze, _ = _simulate(3.0)
+    t = trace.t_pupil_s
+    parts_2d, parts_3d = [], []
+    for start in range(0, len(t), 97):
+        a, b = pupil_datums(cam, obs.take(slice(start, start + 97)), t[start:start + 97])
+        parts_2d += a
+        parts_3d += b
+    assert parts_2d == d2 and parts_3d == d3
+    assert len(obs.take(np.array([0, 5, 9]))) == 3

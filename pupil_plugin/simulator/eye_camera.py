@@ -244,30 +244,47 @@ class EyeCamera:
         self._lid_shape = shape
         self._in_fissure = shape > 0
         self._lower_lid_y = up[1] + self._lower_height * shape
-        self._lid_mid_y = up[1]
 
-    def lid_rows(self, closure, pupil_center_raw_px):
-        """Upper and lower lid rows (N, W) in the upright image for closures (N,) and pupil centres (N, 2)."""
+    def lid_rows(self, closure, pupil_center_raw_px, columns=None):
+        """Upper and lower lid rows in the upright image.
+
+        Parameters
+        ----------
+        closure : (N,) float
+            Lid closure, 0 open … 1 closed.
+        pupil_center_raw_px : (N, 2) float
+            Pupil centres (raw image): the open upper lid follows the gaze.
+        columns : (N,) int, optional
+            One upright-image column per frame; default every column.
+
+        Returns
+        -------
+        upper, lower : (N, W) float, or (N,) with ``columns``.
+        """
         closure = np.clip(np.asarray(closure, dtype=np.float64).reshape(-1), 0.0, 1.0)
         center_up = self._raw_from_upright(np.asarray(pupil_center_raw_px, dtype=np.float64).reshape(-1, 2))
+        if columns is None:
+            shape, lower = self._lid_shape[None, :], self._lower_lid_y[None, :]
+            closure, center_y = closure[:, None], center_up[:, 1:2]
+        else:
+            shape, lower = self._lid_shape[columns], self._lower_lid_y[columns]
+            center_y = center_up[:, 1]
         # Lid–eye coordination: the open upper lid rises and falls with the pupil (Becker & Fuchs 1988).
-        follow = 0.7 * (center_up[:, 1] - self._rest_upright_px[1])
-        upper_open = (self._lid_mid_y + follow)[:, None] - self._upper_open_height * self._lid_shape[None, :]
-        lower = np.broadcast_to(self._lower_lid_y, upper_open.shape)
+        rest_y = self._rest_upright_px[1]
+        upper_open = rest_y + 0.7 * (center_y - rest_y) - self._upper_open_height * shape
         closed = lower - 1.5
-        upper = upper_open + closure[:, None] * (closed - upper_open)
-        return upper, lower
+        upper = upper_open + closure * (closed - upper_open)
+        return upper, np.broadcast_to(lower, upper.shape)
 
     def pupil_visible_fraction(self, projection: EyeProjection, closure) -> np.ndarray:
         """Share (N,) of each pupil left uncovered by the lids."""
         center_up = self._raw_from_upright(projection.pupil_center_px)
-        upper, lower = self.lid_rows(closure, projection.pupil_center_px)
         column = np.clip(np.round(center_up[:, 0]).astype(int), 0, self.resolution - 1)
-        rows = np.arange(len(column))
+        upper, lower = self.lid_rows(closure, projection.pupil_center_px, column)
         minor, major = projection.pupil_axes_px[:, 0] / 2, projection.pupil_axes_px[:, 1] / 2
         theta = np.radians(projection.pupil_angle_deg)
         half_height = np.sqrt((minor * np.sin(theta)) ** 2 + (major * np.cos(theta)) ** 2)
-        return visible_fraction(center_up[:, 1], half_height, upper[rows, column], lower[rows, column])
+        return visible_fraction(center_up[:, 1], half_height, upper, lower)
 
     # --- rendering ------------------------------------------------------------------------------------
 

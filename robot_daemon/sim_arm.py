@@ -12,6 +12,10 @@ to ``t``; tests step time themselves and never sleep. With a ``clock`` (a callab
 monotonic seconds), commands first catch the simulation up to ``clock()``, so a goal takes effect when it
 was given rather than at the last poll.
 
+A goal is ``REACHED`` once the measured pose is within 1 cm and 2° (geodesic angle) of it, as the Kinova
+backend judges it; the arm then settles on the goal exactly. Speed limits outside the firmware's accepted
+ranges are clamped into them, as ``KinovaArm`` sends them.
+
 ``home()`` is a joint-space move to the model's home angles (as the arm's Home is), ``stop()`` brakes at
 the active accelerations, fingers move at about 1.2 s for full travel. ``inject_fault`` makes the arm
 misbehave the ways a daemon must survive: ``"usb"`` (link lost: the arm halts and every snapshot reports
@@ -39,20 +43,16 @@ from robot_daemon.arm import (
     MotionLimits,
     MotionStatus,
 )
+from robot_daemon.kinova import firmware
 from shared.geometry import check_unit_quat, matrix_from_quat, quat_from_matrix, rotation_angle_between
 
 __all__ = [
     "SimArm",
     "FAULTS",
-    "ARRIVAL_POSITION_TOL_M",
-    "ARRIVAL_ROTATION_TOL_RAD",
     "FINGER_SPEED_PER_S",
 ]
 
 FAULTS = ("usb", "timeout", "init")
-#: kinova-ros judges a pose goal reached within 1 cm and 2° (here the geodesic angle, not per Euler angle).
-ARRIVAL_POSITION_TOL_M = 0.01
-ARRIVAL_ROTATION_TOL_RAD = math.radians(2.0)
 #: Full finger travel (0 → 6800) in about 1.2 s.
 FINGER_SPEED_PER_S = 5600.0
 #: kinova-ros' default joint speed for angular moves, used for Home; the base joint's acceleration.
@@ -373,6 +373,6 @@ class SimArm:
     def _within_tolerance(self, goal: traj.CartesianGoal) -> bool:
         T = self._T_base_tool
         return (
-            float(np.linalg.norm(T[:3, 3] - goal.position_m)) <= ARRIVAL_POSITION_TOL_M
-            and rotation_angle_between(T[:3, :3], goal.R_base_tool) <= ARRIVAL_ROTATION_TOL_RAD
+            float(np.linalg.norm(T[:3, 3] - goal.position_m)) <= firmware.POSITION_TOLERANCE_M
+            and rotation_angle_between(T[:3, :3], goal.R_base_tool) <= firmware.ANGLE_TOLERANCE_RAD
         )

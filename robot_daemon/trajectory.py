@@ -22,15 +22,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot_daemon.arm import MotionLimits
+from robot_daemon.kinova import firmware
 from shared.geometry import check_rotation_matrix, matrix_from_rotvec, rotvec_from_matrix
 
 __all__ = [
     "FIRMWARE_DT_S",
-    "SPEED_RANGE_M_S",
-    "ANGULAR_SPEED_RANGE_RAD_S",
     "MAX_ACCEL_M_S2",
     "MAX_ANGULAR_ACCEL_RAD_S2",
-    "check_motion_limits",
+    "firmware_limits",
     "CartesianState",
     "CartesianGoal",
     "step_toward",
@@ -42,9 +41,6 @@ __all__ = [
 ]
 
 FIRMWARE_DT_S = 0.01
-#: Speeds the Jaco² firmware accepts for a trajectory point (Kinova, kinova-ros issue #84).
-SPEED_RANGE_M_S = (0.04, 0.2)
-ANGULAR_SPEED_RANGE_RAD_S = (0.16, 1.07)
 #: The firmware's cartesian accelerations (Kinova, kinova-ros issue #380).
 MAX_ACCEL_M_S2 = 0.64
 MAX_ANGULAR_ACCEL_RAD_S2 = 2.75
@@ -53,23 +49,26 @@ MAX_ANGULAR_ACCEL_RAD_S2 = 2.75
 _NEGLIGIBLE = 1e-12
 
 
-def check_motion_limits(limits: MotionLimits) -> MotionLimits:
-    """Return ``limits`` if the firmware would accept them, else raise ``ValueError`` naming the bad field."""
+def firmware_limits(limits: MotionLimits) -> MotionLimits:
+    """``limits`` as the firmware applies them: speeds clamped into the ranges it accepts (0.04–0.2 m/s,
+    0.16–1.07 rad/s, as ``KinovaArm`` sends them), accelerations capped at its own.
+
+    Raises ``ValueError`` naming the field for anything but a positive finite number.
+    """
     if not isinstance(limits, MotionLimits):
         raise ValueError(f"limits must be a MotionLimits, got {type(limits).__name__}")
-    ranges = {
-        "max_speed_m_s": SPEED_RANGE_M_S,
-        "max_angular_speed_rad_s": ANGULAR_SPEED_RANGE_RAD_S,
-        "max_accel_m_s2": (0.0, MAX_ACCEL_M_S2),
-        "max_angular_accel_rad_s2": (0.0, MAX_ANGULAR_ACCEL_RAD_S2),
-    }
-    for name, (low, high) in ranges.items():
+    for name in ("max_speed_m_s", "max_angular_speed_rad_s", "max_accel_m_s2", "max_angular_accel_rad_s2"):
         value = getattr(limits, name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-            raise ValueError(f"limits.{name} must be a finite number, got {value!r}")
-        if not (low <= value <= high) or value <= 0.0:
-            raise ValueError(f"limits.{name} = {value} is outside the firmware's range ({low}, {high}]")
-    return limits
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"limits.{name} must be a positive finite number, got {value!r}")
+    (speed_low, speed_high) = firmware.TRANSLATION_SPEED_RANGE_M_S
+    (angular_low, angular_high) = firmware.ORIENTATION_SPEED_RANGE_RAD_S
+    return MotionLimits(
+        max_speed_m_s=min(max(float(limits.max_speed_m_s), speed_low), speed_high),
+        max_angular_speed_rad_s=min(max(float(limits.max_angular_speed_rad_s), angular_low), angular_high),
+        max_accel_m_s2=min(float(limits.max_accel_m_s2), MAX_ACCEL_M_S2),
+        max_angular_accel_rad_s2=min(float(limits.max_angular_accel_rad_s2), MAX_ANGULAR_ACCEL_RAD_S2),
+    )
 
 
 def _check_vector(value, size: int, name: str) -> np.ndarray:
@@ -125,7 +124,8 @@ class CartesianState:
 
 @dataclass(frozen=True)
 class CartesianGoal:
-    """Where to go and under which limits. Build with ``CartesianGoal.of`` to validate."""
+    """Where to go and under which limits. Build with ``CartesianGoal.of``: it validates, and holds the limits
+    as the firmware applies them (``firmware_limits``)."""
 
     position_m: np.ndarray
     R_base_tool: np.ndarray
@@ -136,7 +136,7 @@ class CartesianGoal:
         return cls(
             position_m=_check_vector(position_m, 3, "position_m"),
             R_base_tool=check_rotation_matrix(R_base_tool, name="R_base_tool"),
-            limits=check_motion_limits(limits),
+            limits=firmware_limits(limits),
         )
 
 

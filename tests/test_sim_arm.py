@@ -320,8 +320,8 @@ def test_bad_finger_commands_raise_and_change_nothing(fingers):
         ((np.nan, 0.0, 0.5), HOME_Q, SLOW),
         ((0.1, 0.2), HOME_Q, SLOW),
         (HOME_P + 0.05, (1.0, 0.0, 0.0, 0.1), SLOW),
-        (HOME_P + 0.05, HOME_Q, MotionLimits(max_speed_m_s=0.5)),
-        (HOME_P + 0.05, HOME_Q, MotionLimits(max_angular_speed_rad_s=2.0)),
+        (HOME_P + 0.05, HOME_Q, MotionLimits(max_speed_m_s=float("nan"))),
+        (HOME_P + 0.05, HOME_Q, MotionLimits(max_angular_speed_rad_s=-1.0)),
         (HOME_P + 0.05, HOME_Q, None),
     ],
 )
@@ -332,6 +332,13 @@ def test_bad_goals_raise_and_do_not_move_the_arm(position, orientation, limits):
     snapshot = run(arm, 0.0, 0.5)[-1]
     assert snapshot.status == MotionStatus.IDLE
     np.testing.assert_allclose(snapshot.joint_angles_rad, MODEL.home_q_rad)
+
+
+def test_speed_limits_beyond_the_firmware_range_are_clamped_into_it():
+    arm = connected_arm()
+    arm.move_to(HOME_P + np.array([0.0, -0.4, 0.0]), HOME_Q, MotionLimits(max_speed_m_s=0.5))
+    speeds = np.linalg.norm(np.diff(positions(run(arm, 0.0, 1.5)), axis=0), axis=1) / 0.01
+    assert speeds.max() == pytest.approx(0.2, rel=0.02)
 
 
 def test_time_must_be_finite_and_not_go_backwards():

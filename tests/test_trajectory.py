@@ -259,30 +259,46 @@ def test_joint_stop_brakes_each_joint():
 
 
 @pytest.mark.parametrize(
+    "limits, expected",
+    [
+        (MotionLimits(0.3, 0.6, 0.64, 2.75), MotionLimits(0.2, 0.6, 0.64, 2.75)),
+        (MotionLimits(0.01, 0.6, 0.64, 2.75), MotionLimits(0.04, 0.6, 0.64, 2.75)),
+        (MotionLimits(0.1, 1.2, 0.64, 2.75), MotionLimits(0.1, 1.07, 0.64, 2.75)),
+        (MotionLimits(0.1, 0.1, 0.64, 2.75), MotionLimits(0.1, 0.16, 0.64, 2.75)),
+        (MotionLimits(0.1, 0.6, 1.0, 3.0), MotionLimits(0.1, 0.6, 0.64, 2.75)),
+        (MotionLimits(0.1, 0.6, 0.2, 1.0), MotionLimits(0.1, 0.6, 0.2, 1.0)),
+        (MotionLimits(0.04, 0.16, 0.64, 2.75), MotionLimits(0.04, 0.16, 0.64, 2.75)),
+        (MotionLimits(0.2, 1.07, 0.01, 0.01), MotionLimits(0.2, 1.07, 0.01, 0.01)),
+    ],
+)
+def test_limits_are_brought_into_the_firmware_ranges(limits, expected):
+    assert traj.firmware_limits(limits) == expected
+
+
+@pytest.mark.parametrize(
     "limits",
     [
-        MotionLimits(max_speed_m_s=0.3),
-        MotionLimits(max_speed_m_s=0.01),
-        MotionLimits(max_angular_speed_rad_s=1.2),
-        MotionLimits(max_angular_speed_rad_s=0.1),
         MotionLimits(max_accel_m_s2=0.0),
-        MotionLimits(max_accel_m_s2=1.0),
-        MotionLimits(max_angular_accel_rad_s2=3.0),
+        MotionLimits(max_speed_m_s=-0.1),
         MotionLimits(max_speed_m_s=float("nan")),
+        MotionLimits(max_angular_accel_rad_s2=float("inf")),
         MotionLimits(max_speed_m_s="0.1"),
         MotionLimits(max_speed_m_s=True),
     ],
 )
-def test_limits_outside_the_firmware_range_are_refused(limits):
+def test_limits_that_are_not_positive_numbers_are_refused(limits):
     with pytest.raises(ValueError, match="limits"):
-        traj.check_motion_limits(limits)
+        traj.firmware_limits(limits)
 
 
-def test_firmware_extremes_are_accepted():
-    traj.check_motion_limits(MotionLimits(0.04, 0.16, 0.64, 2.75))
-    traj.check_motion_limits(MotionLimits(0.2, 1.07, 0.01, 0.01))
+def test_limits_must_be_motion_limits():
     with pytest.raises(ValueError, match="MotionLimits"):
-        traj.check_motion_limits({"max_speed_m_s": 0.1})
+        traj.firmware_limits({"max_speed_m_s": 0.1})
+
+
+def test_goal_holds_the_applied_limits():
+    goal = traj.CartesianGoal.of([0, 0, 0], np.eye(3), MotionLimits(max_speed_m_s=0.5))
+    assert goal.limits.max_speed_m_s == 0.2
 
 
 def test_bad_goals_and_states_raise():

@@ -7,6 +7,7 @@ every face (vectorised numpy, ``Scene.raycast`` in chunks) to get depth and the 
 up per pixel; no textures, no noise. It is timed on a few frames only (it is slow).
 
 Run: ``python -m benchmarks.bench_sim_render`` (single-threaded OpenCV, as one core of the simulator would be).
+Both wall-clock and thread CPU time are reported: on a shared machine the CPU time is what one core costs.
 """
 
 from __future__ import annotations
@@ -25,10 +26,20 @@ from pupil_plugin.simulator.world_camera import d435
 FPS = 30
 
 
-def _stats(seconds) -> dict:
-    ms = np.asarray(seconds) * 1e3
-    return {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)), "min_ms": float(ms.min()),
-            "frames": int(ms.size)}
+def _stats(wall_s, cpu_s) -> dict:
+    wall, cpu = np.asarray(wall_s) * 1e3, np.asarray(cpu_s) * 1e3
+    return {"median_ms": float(np.median(wall)), "p95_ms": float(np.percentile(wall, 95)),
+            "cpu_median_ms": float(np.median(cpu)), "cpu_p95_ms": float(np.percentile(cpu, 95)), "frames": int(wall.size)}
+
+
+def _timed(function, items):
+    wall, cpu = [], []
+    for item in items:
+        start_wall, start_cpu = time.perf_counter(), time.thread_time()
+        function(item)
+        cpu.append(time.thread_time() - start_cpu)
+        wall.append(time.perf_counter() - start_wall)
+    return _stats(wall, cpu)
 
 
 def _naive_frame(scene, color, T_world_camera, chunk: int = 20000):
@@ -47,18 +58,7 @@ def _naive_frame(scene, color, T_world_camera, chunk: int = 20000):
     return bgr.reshape(H, W, 3), depth.reshape(H, W)
 
 
-def _time_ours(scene, color, depth, poses) -> list[float]:
-    renderer = WorldRenderer(scene, color, depth=depth, rng=np.random.default_rng(0))
-    renderer.render(poses[0])  # warm-up: textures, LUTs
-    seconds = []
-    for T in poses:
-        start = time.perf_counter()
-        renderer.render(T)
-        seconds.append(time.perf_counter() - start)
-    return seconds
-
-
-def main(frames: int = 90, naive_frames: int = 2) -> dict:
+def main(frames: int = 90, naive_frames: int = 1) -> dict:
     cv2.setNumThreads(1)
     scene = load_scene(default_scene_path(), include=["box"])
     head = SwayingHead(default_head_pose(2.0), rng=np.random.default_rng(1))
@@ -66,20 +66,18 @@ def main(frames: int = 90, naive_frames: int = 2) -> dict:
     results = {}
     for label, size in (("1280x720", (1280, 720)), ("1920x1080", (1920, 1080))):
         camera = d435(size)
-        ours = _stats(_time_ours(scene, camera.color, camera.depth, poses))
-        naive_seconds = []
-        for T in poses[:naive_frames]:
-            start = time.perf_counter()
-            _naive_frame(scene, camera.color, T)
-            naive_seconds.append(time.perf_counter() - start)
-        naive = _stats(naive_seconds)
+        renderer = WorldRenderer(scene, camera.color, depth=camera.depth, rng=np.random.default_rng(0))
+        renderer.render(poses[0])  # warm-up: textures, LUTs
+        ours = _timed(renderer.render, poses)
+        naive = _timed(lambda T: _naive_frame(scene, camera.color, T), poses[:naive_frames])
         results[label] = {"ours": ours, "naive_raycast": naive,
-                          "speedup_median": naive["median_ms"] / ours["median_ms"],
-                          "realtime_factor_at_30fps": (1000 / FPS) / ours["median_ms"]}
-        print(f"{label}: ours median {ours['median_ms']:.1f} ms, p95 {ours['p95_ms']:.1f} ms, "
-              f"min {ours['min_ms']:.1f} ms over {ours['frames']} frames | naive ray cast median "
-              f"{naive['median_ms']:.0f} ms ({naive['frames']} frames) | {results[label]['speedup_median']:.0f}x | "
-              f"{results[label]['realtime_factor_at_30fps']:.2f}x real time at {FPS} FPS")
+                          "speedup_cpu_median": naive["cpu_median_ms"] / ours["cpu_median_ms"],
+                          "realtime_factor_at_30fps_cpu": (1000 / FPS) / ours["cpu_median_ms"]}
+        print(f"{label}: ours CPU median {ours['cpu_median_ms']:.1f} ms, p95 {ours['cpu_p95_ms']:.1f} ms "
+              f"(wall median {ours['median_ms']:.1f}, p95 {ours['p95_ms']:.1f}) over {ours['frames']} frames | "
+              f"naive ray cast CPU {naive['cpu_median_ms']:.0f} ms ({naive['frames']} frame) | "
+              f"{results[label]['speedup_cpu_median']:.0f}x | "
+              f"{results[label]['realtime_factor_at_30fps_cpu']:.2f}x real time at {FPS} FPS")
     return results
 
 

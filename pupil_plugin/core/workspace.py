@@ -96,7 +96,7 @@ def marker_pose(position_m, normal, up=None) -> np.ndarray:
 # --- the workspace ---------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class StaticMarker:
     """A marker fixed in the world.
 
@@ -129,7 +129,7 @@ class StaticMarker:
         return self.T_world_marker[:3, 2].copy()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class GroupMarker:
     """A marker of a group: ``T_group_marker`` (4, 4) is its pose in the group frame."""
 
@@ -137,7 +137,7 @@ class GroupMarker:
     T_group_marker: np.ndarray
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class MarkerGroup:
     """Markers rigidly attached to one movable object (the thesis box, §5.2).
 
@@ -165,7 +165,7 @@ class MarkerGroup:
         return tuple(m.id for m in self.markers)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class Workspace:
     """A loaded workspace file. Build with :func:`load_workspace` or :func:`workspace_from_dict`."""
 

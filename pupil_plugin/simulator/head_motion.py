@@ -84,7 +84,7 @@ def _moved(poses, translation, rotation) -> np.ndarray:
     return out
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class StaticHead:
     """The head does not move: ``T_world_camera(t_s)`` is ``T`` for every t."""
 
@@ -100,7 +100,7 @@ class StaticHead:
         return poses[0] if scalar else poses
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class SwayingHead:
     """Slow involuntary sway about a rest pose: a sum of sinusoids per axis, camera frame.
 
@@ -150,7 +150,7 @@ class SwayingHead:
         return poses[0] if scalar else poses
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class LookAroundHead:
     """The head stays at ``eye_world_m`` and turns smoothly to look at a sequence of targets.
 

@@ -48,7 +48,7 @@ _AMBIENT = 0.45
 _NOISE_POOL_EXTRA = 4099  # random offsets into a pool one frame (plus this) long give fresh-looking noise
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class MarkerTruth:
     """Markers fully in view and not hidden: ``ids`` (N,) int64 and ``corners_px`` (N, 4, 2) float64, the black
     square's corners in the delivered (distorted) image, ArUco order."""
@@ -63,7 +63,7 @@ class MarkerTruth:
         return self.corners_px[index[0]]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class RenderedFrame:
     """One simulated RGB-D frame.
 

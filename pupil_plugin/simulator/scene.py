@@ -54,7 +54,7 @@ def default_scene_path() -> Path:
     return default_workspace_path().with_name("thesis_scene.toml")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class Surface:
     """A named piece of geometry: ``quads_m`` (F, 4, 3) in the frame it was defined in, one colour."""
 
@@ -64,7 +64,7 @@ class Surface:
     group: str | None = None  # set for a group's box: its quads are in the group frame
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class Location:
     """A named point to look at (thesis §5.1 / §6.1 gaze-intersection locations), world frame."""
 
@@ -75,7 +75,7 @@ class Location:
     note: str = ""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class RayHits:
     """First front-facing surface hit by each ray (N rays).
 
@@ -99,7 +99,7 @@ class RayHits:
     surface: tuple
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: no field-by-field ==
 class Scene:
     """A workspace in its surroundings. Build with :func:`load_scene`; arrays are world frame, metres.
 
@@ -228,17 +228,18 @@ class Scene:
         directions = directions / norms
         V, n = self.face_vertices_world_m, self.face_normals_world
         facing = directions @ n.T  # (N, F)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.einsum("fk,fk->f", n, V[:, 0])[None, :] - origins @ n.T
-            t = t / facing
-        points = origins[:, None, :] + t[..., None] * directions[:, None, :]  # (N, F, 3)
-        inside = np.ones(t.shape, dtype=bool)
+        front = facing < -1e-12  # single-sided faces, seen from the front only
+        numerator = np.einsum("fk,fk->f", n, V[:, 0])[None, :] - origins @ n.T
+        t = np.where(front, numerator / np.where(front, facing, -1.0), np.inf)
+        t = np.where(t > 1e-9, t, np.inf)
+        finite_t = np.where(np.isfinite(t), t, 0.0)
+        points = origins[:, None, :] + finite_t[..., None] * directions[:, None, :]  # (N, F, 3)
+        inside = np.isfinite(t)
         for k in range(4):
             edge = V[:, (k + 1) % 4] - V[:, k]
             inside &= np.einsum("nfk,fk->nf", np.cross(edge[None], points - V[None, :, k]), n) >= -1e-12
-        valid = inside & (facing < -1e-12) & (t > 1e-9)
         # markers lie on their surface: at equal distance the marker wins
-        distance = np.where(valid, t - 1e-7 * (self.face_marker_ids >= 0)[None, :], np.inf)
+        distance = np.where(inside, t - 1e-7 * (self.face_marker_ids >= 0)[None, :], np.inf)
         face = np.argmin(distance, axis=1)
         hit = np.isfinite(distance[np.arange(len(face)), face])
         rows = np.arange(len(face))

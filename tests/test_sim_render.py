@@ -246,3 +246,27 @@ def test_small_camera_without_distortion_is_supported(scene):
     small = CameraIntrinsics.from_fov(320, 240, 70.0)
     frame = WorldRenderer(scene, small, depth=small).render(default_head_pose(1.5), truth=True)
     assert frame.bgr.shape == (240, 320, 3) and frame.depth_true_m.shape == (240, 320)
+
+
+def test_marker_crossing_the_image_border_keeps_its_texture(scene):
+    """A marker only partly in view is painted as a marker (its black square shows), not as a blank quad."""
+    renderer = WorldRenderer(scene, CAMERA.color, image_noise_std=0.0)
+    T = look_at((0.0, -0.85, 0.25), (0.12, -0.6, 0.0))
+    frame = renderer.render(T)
+    ids, corners = scene.marker_corners_world()
+    camera = np.linalg.inv(T)
+    W, H = CAMERA.color.size
+    checked = 0
+    for marker_id, square in zip(ids, corners):
+        pixels = CAMERA.color.project(square @ camera[:3, :3].T + camera[:3, 3])
+        if np.isnan(pixels).any():
+            continue
+        inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < W) & (pixels[:, 1] >= 0) & (pixels[:, 1] < H)
+        if inside.any() and not inside.all():
+            mask = np.zeros((H, W), np.uint8)
+            cv2.fillConvexPoly(mask, np.round(pixels).astype(np.int32), 1)
+            grey = cv2.cvtColor(frame.bgr, cv2.COLOR_BGR2GRAY)[mask > 0]
+            assert np.mean(grey < 80) > 0.3, f"marker {marker_id} lost its texture"
+            assert marker_id not in frame.markers.ids
+            checked += 1
+    assert checked >= 1

@@ -39,7 +39,8 @@ __all__ = ["MarkerTruth", "RenderedFrame", "WorldRenderer"]
 
 _SUBPIXEL_BITS = 4
 _GUARD_PX = 64
-_EDGE_STEP_PX = 24  # outline sampling: the distortion bends a 24 px chord by far less than a pixel
+_EDGE_STEP_PX = 24
+_MARKER_GUARD_SCALE = 1.3  # outline sampling: the distortion bends a 24 px chord by far less than a pixel
 _MIP_CELL_PX = (1, 2, 4, 8, 16, 32, 64)
 _MARKER_SUPERSAMPLING = 2
 _PAPER_WHITE, _INK_BLACK = 235, 25
@@ -250,18 +251,28 @@ class WorldRenderer:
         V = scene.face_vertices_world_m @ R.T + t  # (F, 4, 3)
         n = scene.face_normals_world @ R.T
         d = np.einsum("fk,fk->f", n, V[:, 0])
-        x_lo, x_hi, y_lo, y_hi = self._frustum
-        planes = np.array([[0, 0, 1, -self.near_m], [1, 0, -x_lo, 0], [-1, 0, x_hi, 0], [0, 1, -y_lo, 0],
-                           [0, -1, y_hi, 0]], dtype=np.float64)  # a·X + b >= 0 inside
+        planes = self._frustum_planes(1.0)
         inside = np.einsum("pk,fvk->fvp", planes[:, :3], V) + planes[:, 3] >= 0  # (F, 4, P)
         candidates = np.flatnonzero((d < -1e-9) & ~np.any(~inside.any(axis=1), axis=1))
+        # A marker crossing the image border keeps its four corners (for its texture) while they stay where the
+        # distortion model is still one-to-one; only beyond that it is clipped (and then painted blank).
+        wide = self._frustum_planes(_MARKER_GUARD_SCALE)
+        marker_whole = np.all(np.einsum("pk,fvk->fvp", wide[:, :3], V) + wide[:, 3] >= 0, axis=(1, 2))
+        marker_whole &= scene.face_marker_ids >= 0
         polygons = {}
         for f in candidates:
-            polygon = V[f] if inside[f].all() else _clip(V[f], planes)
+            polygon = V[f] if inside[f].all() or marker_whole[f] else _clip(V[f], planes)
             if len(polygon) >= 3:
                 polygons[f] = polygon
         order = _paint_order(list(polygons), V, n, d, {f: self._pinhole_px(p) for f, p in polygons.items()})
         return [(f, polygons[f], n[f], d[f]) for f in order]
+
+    def _frustum_planes(self, scale: float) -> np.ndarray:
+        """The guard-banded view frustum, widened by ``scale`` in normalised coordinates: planes (5, 4) with
+        ``a·X + b >= 0`` inside, camera frame."""
+        x_lo, x_hi, y_lo, y_hi = (scale * b for b in self._frustum)
+        return np.array([[0, 0, 1, -self.near_m], [1, 0, -x_lo, 0], [-1, 0, x_hi, 0], [0, 1, -y_lo, 0],
+                         [0, -1, y_hi, 0]], dtype=np.float64)
 
     def _pinhole_px(self, points_camera) -> np.ndarray:
         """Undistorted pixel coordinates (M, 2) of camera-frame points (M, 3) in front of the camera."""

@@ -1,0 +1,232 @@
+"""The Pupil plugin's settings: what ``get_init_dict()`` persists, and how it becomes a ``PipelineConfig``.
+
+Pupil builds a plugin as ``cls(g_pool, **init_dict)`` from the ``loaded_plugins`` it saved last session, so a
+settings dict may come from an older version of this plugin or be edited by hand. Reading it is therefore
+lenient — an unknown key or a bad value is reported and replaced by its default, never raised (an exception in
+``__init__`` kills Capture's world process) — and the corrected settings are what ``to_init_dict`` returns, so
+``cls(g_pool, **p.get_init_dict()).get_init_dict() == p.get_init_dict()``. Changing one setting from the menu is
+strict (:meth:`PluginSettings.replace` raises ``ValueError`` naming the setting), so the menu can say why.
+
+Everything here is msgpack-native (str, bool, float) because Pupil saves it with msgpack. Pure module: file
+reads only (workspace, blink profile, Zenoh config TOML).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+from pupil_plugin.core.blink_profile import BlinkProfile, ProfileError, load_blink_profile
+from pupil_plugin.core.decision import DecisionParams
+from pupil_plugin.core.gaze_intersection import IntersectionParams
+from pupil_plugin.core.pipeline import PipelineConfig
+from pupil_plugin.core.stability_window import StabilityParams
+from pupil_plugin.core.workspace import default_workspace_path, load_workspace, read_toml
+from shared.keys import TrackerKeys, check_id
+from shared.messages import GoalMethod
+
+__all__ = [
+    "MODES",
+    "INTERSECTION_SHAPES",
+    "PluginSettings",
+    "SettingsProblem",
+    "settings_from_init_dict",
+    "pipeline_config_from_settings",
+    "transport_from_settings",
+]
+
+MODES = tuple(m.value for m in GoalMethod)
+INTERSECTION_SHAPES = ("cone", "cylinder")
+_ENDPOINT_PROTOCOLS = ("tcp/", "tls/", "udp/", "quic/", "ws/", "unixsock-stream/")
+
+
+def _finite(name: str, value, *, low: float, high: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if not low <= value <= high:
+        raise ValueError(f"{name} must be between {low} and {high}, got {value}")
+    return float(value)
+
+
+def _text(name: str, value) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"{name} must be a string, got {type(value).__name__}")
+    return value
+
+
+@dataclass(frozen=True)
+class PluginSettings:
+    """Every setting of the "Gaze Robot Control" plugin (Capture and Player).
+
+    Attributes
+    ----------
+    enabled : bool
+        Connect to the robot daemon over Zenoh and publish (eye status, headset pose, goals, commands). Off: the
+        pipeline still runs and shows what it would do, nothing leaves the process.
+    mode : str
+        ``"closest_marker"`` (a predefined target's goal) or ``"gaze_intersection"`` (gaze ray ∩ depth).
+    workspace_path, blink_profile_path : str
+        Files to load; ``""`` = the shipped thesis workspace / the thesis's blink parameters.
+    intersection_shape : str
+        ``"cone"`` (radius grows with distance) or ``"cylinder"`` (the thesis's fixed radius).
+    radius_m : float
+        Cylinder radius, and the cone's radius at short range.
+    cone_half_angle_deg : float
+    offset_m : float
+        Gaze-intersection goals stand off this far along the surface normal.
+    stability_window_s : float
+        The gaze point must be stable over this window before a command becomes a goal.
+    robot_id, tracker_id : str
+        Zenoh namespaces (``shared.keys``).
+    zenoh_connect : str
+        The daemon's endpoint (the plugin is a Zenoh client of it).
+    zenoh_config_path : str
+        Optional TOML file whose ``[zenoh]`` section (``shared.transport.TransportConfig``, role tracker) replaces
+        ``zenoh_connect``: TLS, user/password, other endpoints.
+    eye_status_rate_hz : float
+        Publish at most this many ``EyeStatus`` per second over Zenoh (0 = every gaze sample); recordings get all.
+    worker_thread : bool
+        Run the pipeline on a worker thread that drops stale world frames (Capture default). Off: every frame is
+        processed inside the world loop, which then waits for it.
+    """
+
+    enabled: bool = False
+    mode: str = GoalMethod.CLOSEST_MARKER.value
+    workspace_path: str = ""
+    blink_profile_path: str = ""
+    intersection_shape: str = "cone"
+    radius_m: float = IntersectionParams.radius_m
+    cone_half_angle_deg: float = IntersectionParams.cone_half_angle_deg
+    offset_m: float = DecisionParams.offset_m
+    stability_window_s: float = StabilityParams.window_s
+    robot_id: str = "arm1"
+    tracker_id: str = "tracker"
+    zenoh_connect: str = "tcp/127.0.0.1:7447"
+    zenoh_config_path: str = ""
+    eye_status_rate_hz: float = 30.0
+    worker_thread: bool = True
+
+    def __post_init__(self):
+        for name in ("enabled", "worker_thread"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.intersection_shape not in INTERSECTION_SHAPES:
+            raise ValueError(f"intersection_shape must be one of {', '.join(INTERSECTION_SHAPES)}, "
+                             f"got {self.intersection_shape!r}")
+        for name, low, high in (("radius_m", 0.005, 0.5), ("cone_half_angle_deg", 0.1, 20.0), ("offset_m", 0.0, 0.5),
+                                ("stability_window_s", 0.1, 10.0), ("eye_status_rate_hz", 0.0, 1000.0)):
+            object.__setattr__(self, name, _finite(name, getattr(self, name), low=low, high=high))
+        for name in ("workspace_path", "blink_profile_path", "zenoh_config_path", "zenoh_connect"):
+            _text(name, getattr(self, name))
+        check_id(self.tracker_id, name="tracker_id")
+        TrackerKeys(self.tracker_id, self.robot_id)  # also refuses the reserved robot id "tracker"
+        if not self.zenoh_connect.startswith(_ENDPOINT_PROTOCOLS) or " " in self.zenoh_connect:
+            raise ValueError(f"zenoh_connect must be an endpoint such as 'tcp/127.0.0.1:7447', "
+                             f"got {self.zenoh_connect!r}")
+
+    def replace(self, **changes) -> "PluginSettings":
+        """A copy with ``changes`` applied; raises ``ValueError`` naming a bad or unknown setting."""
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise ValueError(f"unknown setting(s) {', '.join(sorted(unknown))}")
+        return replace(self, **changes)
+
+    def to_init_dict(self) -> dict:
+        """msgpack-native dict of every setting (what ``get_init_dict()`` returns)."""
+        return asdict(self)
+
+    @property
+    def keys(self) -> TrackerKeys:
+        return TrackerKeys(self.tracker_id, self.robot_id)
+
+
+def settings_from_init_dict(init: Mapping) -> tuple[PluginSettings, tuple[str, ...]]:
+    """Lenient reading of a saved settings dict: ``(settings, problems)``.
+
+    Unknown keys are dropped and bad values replaced by their defaults, each with a problem text naming the key.
+    Never raises for any mapping.
+    """
+    problems: list[str] = []
+    if not isinstance(init, Mapping):
+        return PluginSettings(), (f"settings must be a mapping, got {type(init).__name__}; using defaults",)
+    known = {f.name for f in fields(PluginSettings)}
+    for key in init:
+        if key not in known:
+            problems.append(f"unknown setting {key!r} ignored")
+    settings = PluginSettings()
+    for f in fields(PluginSettings):
+        if f.name not in init:
+            continue
+        try:
+            settings = settings.replace(**{f.name: init[f.name]})
+        except (ValueError, TypeError) as exc:
+            problems.append(f"setting {f.name!r}: {exc}; using the default {getattr(PluginSettings(), f.name)!r}")
+    return settings, tuple(problems)
+
+
+@dataclass(frozen=True)
+class SettingsProblem:
+    """Settings that cannot be used (falsy), with the reason."""
+
+    reason: str
+
+    def __bool__(self) -> bool:
+        return False
+
+
+def _blink_profile(settings: PluginSettings) -> BlinkProfile:
+    if not settings.blink_profile_path:
+        return BlinkProfile()
+    return load_blink_profile(Path(settings.blink_profile_path).expanduser())
+
+
+def pipeline_config_from_settings(settings: PluginSettings) -> PipelineConfig | SettingsProblem:
+    """Load the workspace and blink profile the settings name and build the pipeline's configuration."""
+    path = Path(settings.workspace_path).expanduser() if settings.workspace_path else default_workspace_path()
+    try:
+        workspace = load_workspace(path)
+    except (OSError, ValueError) as exc:
+        return SettingsProblem(f"cannot load workspace {path}: {exc}")
+    try:
+        profile = _blink_profile(settings)
+    except ProfileError as exc:
+        return SettingsProblem(f"cannot load blink profile: {exc}")
+    try:
+        intersection = replace(IntersectionParams(), mode=settings.intersection_shape, radius_m=settings.radius_m,
+                               cone_half_angle_deg=settings.cone_half_angle_deg)
+        mode = GoalMethod(settings.mode)
+        return PipelineConfig(
+            workspace=workspace, profile=profile, mode=mode, intersection=intersection,
+            stability=replace(StabilityParams(), window_s=settings.stability_window_s),
+            decision=replace(DecisionParams(mode=mode), offset_m=settings.offset_m),
+        )
+    except ValueError as exc:
+        return SettingsProblem(f"pipeline parameters: {exc}")
+
+
+def transport_from_settings(settings: PluginSettings):
+    """The tracker's ``shared.transport.TransportConfig`` (client of ``zenoh_connect`` unless a config file says
+    otherwise), or a :class:`SettingsProblem`."""
+    from shared.transport import TransportConfig  # validation only; zenoh itself is imported when opening
+
+    if not settings.zenoh_config_path:
+        try:
+            return TransportConfig.from_dict({"connect": [settings.zenoh_connect]}, role="tracker")
+        except ValueError as exc:
+            return SettingsProblem(f"zenoh_connect: {exc}")
+    path = Path(settings.zenoh_config_path).expanduser()
+    try:
+        data = read_toml(path)
+    except (OSError, ValueError) as exc:
+        return SettingsProblem(f"cannot read Zenoh config {path}: {exc}")
+    section = data.get("zenoh")
+    if not isinstance(section, Mapping):
+        return SettingsProblem(f"{path}: no [zenoh] table")
+    try:
+        return TransportConfig.from_dict(section, role="tracker")
+    except ValueError as exc:
+        return SettingsProblem(f"{path} [zenoh]: {exc}")

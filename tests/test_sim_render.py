@@ -27,11 +27,6 @@ def renderer(scene):
     return WorldRenderer(scene, CAMERA.color, depth=CAMERA.depth, rng=np.random.default_rng(7))
 
 
-@pytest.fixture(scope="module")
-def exact(scene):
-    return WorldRenderer(scene, CAMERA.color, depth=CAMERA.depth, depth_noise=DepthNoise.none(), image_noise_std=0.0)
-
-
 def _detector(scene):
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -124,10 +119,14 @@ def test_box_hides_marker_behind_it(scene):
     assert {20, 21, 22, 23} <= set(with_box.markers.ids.tolist())
 
 
-def test_depth_and_face_ids_match_ray_casting(scene, exact):
-    """Exact depth equals an independent per-pixel ray cast (inside faces); measured depth is close to it."""
+@pytest.mark.parametrize("extras", [("box",), ("box", "slanted_board", "back_wall", "side_wall")])
+def test_depth_and_face_ids_match_ray_casting(extras):
+    """Exact depth and the face seen equal an independent per-pixel ray cast (inside faces, so the painting order
+    is checked too); measured depth is close to it."""
+    scene = load_scene(default_scene_path(), include=extras)
+    exact = WorldRenderer(scene, CAMERA.color, depth=CAMERA.depth, depth_noise=DepthNoise.none(), image_noise_std=0.0)
     rng = np.random.default_rng(3)
-    for T in _views()[:5]:
+    for T in _views():
         frame = exact.render(T, truth=True)
         ids = frame.face_id
         same = (cv2.erode(ids, np.ones((7, 7), np.uint8)) == ids) & (cv2.dilate(ids, np.ones((7, 7), np.uint8)) == ids)
@@ -193,6 +192,21 @@ def test_no_distortion_and_1080p(scene):
         _, ids, _ = _detector(scene).detectMarkers(frame.bgr)
         assert frame.bgr.shape == (camera.height, camera.width, 3)
         assert len(set(ids.ravel().tolist()) & set(frame.markers.ids.tolist())) >= 10
+
+
+def test_d435_preset_has_the_datasheet_field_of_view():
+    for size in ((1280, 720), (1920, 1080)):
+        color = d435(size).color
+        assert np.degrees(2 * np.arctan(color.width / 2 / color.fx)) == pytest.approx(69.4, abs=0.1)
+        assert np.degrees(2 * np.arctan(color.height / 2 / color.fy)) == pytest.approx(42.5, abs=0.1)
+    camera = d435()
+    assert camera.depth.size == (848, 480) and d435(depth_size=(640, 480)).depth.size == (640, 480)
+    assert 0.4 < camera.depth_samples_per_color_px < 0.5
+    # mild distortion: a few pixels at the edges
+    W, H = camera.color.size
+    edge = np.array([[0, 0], [W - 1, 0], [0, (H - 1) / 2], [W - 1, H - 1]], dtype=float)
+    shift = np.linalg.norm(camera.color.undistort_pixels(edge) - edge, axis=1)
+    assert 1 < shift.max() < 8
 
 
 def test_seeded_renders_are_deterministic(scene):

@@ -21,6 +21,7 @@ import numpy as np
 from pupil_plugin.core.workspace import (
     TomlChecker,
     Workspace,
+    default_workspace_path,
     load_workspace,
     marker_pose,
     read_toml,
@@ -49,8 +50,6 @@ _SQUARE = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5,
 
 def default_scene_path() -> Path:
     """The thesis scene (``pupil_plugin/workspaces/thesis_scene.toml``)."""
-    from pupil_plugin.core.workspace import default_workspace_path
-
     return default_workspace_path().with_name("thesis_scene.toml")
 
 

@@ -284,3 +284,23 @@ def test_marker_crossing_the_image_border_keeps_its_texture(scene):
             assert marker_id not in frame.markers.ids
             checked += 1
     assert checked >= 1
+
+
+def test_random_poses_anywhere_never_break_the_contract():
+    """Seeded fuzz: poses all around and inside the scene (under the table, in walls, grazing, upside down)."""
+    scene = load_scene(default_scene_path(), include=["box", "slanted_board", "back_wall", "side_wall"])
+    color = d435().color.scaled_to(320, 180)
+    renderer = WorldRenderer(scene, color, depth=d435().depth, rng=np.random.default_rng(0))
+    rng = np.random.default_rng(99)
+    for _ in range(60):
+        eye = rng.uniform((-1.5, -1.8, -0.8), (1.5, 0.5, 1.5))
+        R = cv2.Rodrigues(rng.normal(size=3) * 2)[0]
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, eye
+        frame = renderer.render(T, truth=True)
+        assert frame.bgr.shape == (180, 320, 3) and frame.depth_m.shape == (180, 320)
+        assert np.all(np.isfinite(frame.depth_m)) and np.all(frame.depth_m >= 0)
+        assert np.all(np.isfinite(frame.depth_true_m)) and np.all(frame.depth_true_m >= 0)
+        assert frame.face_id.max() <= len(scene.face_surfaces)
+        corners = frame.markers.corners_px
+        assert np.all((corners >= 0) & (corners <= (319, 179)))

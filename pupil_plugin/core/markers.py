@@ -1,0 +1,682 @@
+"""ArUco marker detection on the distorted colour image: full frame, and in regions predicted from the last pose.
+
+OpenCV's ``cv2.aruco.ArucoDetector`` (the class API of OpenCV ≥ 4.7; the free ``detectMarkers`` function is gone
+in 5.x) finds the markers; corner pixels come out in ArUco order (top-left, top-right, bottom-right, bottom-left of
+the printed face) on the distorted image and are undistorted with the world camera's intrinsics.
+
+Full-frame detection is the costly step of localisation (the thesis spent 76 ms per frame in it). Between frames
+the markers move little, so :class:`TrackingMarkerDetector` looks only where they are expected: around the map's
+markers projected with the last pose and around last frame's detections. It packs those padded crops into one
+small mosaic and runs the detector once on it, scans one tile of the frame per call to discover markers that
+nothing predicted (every tile once per ``rows * cols`` frames), and falls back to a full-frame scan when the
+predicted regions come up (nearly) empty.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import cv2
+import numpy as np
+
+from pupil_plugin.core.camera import CameraIntrinsics
+
+__all__ = [
+    "MarkerDetections",
+    "aruco_dictionary",
+    "make_aruco_detector",
+    "to_gray",
+    "refine_corners",
+    "detect_markers",
+    "detect_markers_in_regions",
+    "regions_around",
+    "dictionary_codes",
+    "quad_lattice",
+    "sample_gray",
+    "verify_markers",
+    "TrackingParams",
+    "TrackingMarkerDetector",
+]
+
+_MOSAIC_GAP_PX = 8
+
+
+@dataclass(frozen=True)
+class MarkerDetections:
+    """Markers found in one image.
+
+    Attributes
+    ----------
+    ids : (N,) int64
+        Marker ids, as detected (duplicates possible if the scene has them).
+    corners_px : (N, 4, 2) float64
+        Corner pixels on the distorted image, ArUco order.
+    undistorted_px : (N, 4, 2) float64
+        The same corners on the ideal pinhole image with the same ``K`` (equal to ``corners_px`` without
+        intrinsics or distortion).
+    full_frame : bool
+        True when the whole image was searched at full resolution.
+    """
+
+    ids: np.ndarray
+    corners_px: np.ndarray
+    undistorted_px: np.ndarray
+    full_frame: bool = True
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @classmethod
+    def empty(cls, *, full_frame: bool = True) -> "MarkerDetections":
+        return cls(np.zeros(0, np.int64), np.zeros((0, 4, 2)), np.zeros((0, 4, 2)), full_frame)
+
+    @classmethod
+    def from_corners(cls, ids, corners_px, intrinsics: CameraIntrinsics | None, *,
+                     full_frame: bool = True) -> "MarkerDetections":
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        corners = np.asarray(corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
+        if intrinsics is None or len(ids) == 0:
+            undistorted = corners.copy()
+        else:
+            undistorted = intrinsics.undistort_pixels(corners.reshape(-1, 2)).reshape(-1, 4, 2)
+        return cls(ids, corners, undistorted, full_frame)
+
+    def select(self, mask) -> "MarkerDetections":
+        mask = np.asarray(mask)
+        return MarkerDetections(self.ids[mask], self.corners_px[mask], self.undistorted_px[mask], self.full_frame)
+
+
+def aruco_dictionary(name: str | int) -> cv2.aruco.Dictionary:
+    """A predefined ArUco dictionary by its OpenCV name (``"DICT_4X4_50"``, ``"4X4_50"``) or enum value."""
+    if isinstance(name, (int, np.integer)):
+        return cv2.aruco.getPredefinedDictionary(int(name))
+    key = str(name).upper()
+    if not key.startswith("DICT_"):
+        key = "DICT_" + key
+    value = getattr(cv2.aruco, key, None)
+    if not isinstance(value, int):
+        raise ValueError(f"unknown ArUco dictionary {name!r}")
+    return cv2.aruco.getPredefinedDictionary(value)
+
+
+def make_aruco_detector(dictionary: str | int = "DICT_4X4_50",
+                        parameters: Mapping[str, float | int] | None = None) -> cv2.aruco.ArucoDetector:
+    """An ``ArucoDetector`` with ``cv2.aruco.DetectorParameters`` overridden by name.
+
+    Parameters
+    ----------
+    dictionary : str or int
+        See :func:`aruco_dictionary`.
+    parameters : mapping, optional
+        ``DetectorParameters`` attribute → value; the rest keep OpenCV's defaults.
+    """
+    detector_parameters = cv2.aruco.DetectorParameters()
+    for key, value in (parameters or {}).items():
+        if key.startswith("_") or not hasattr(detector_parameters, key):
+            raise ValueError(f"unknown ArUco detector parameter {key!r}")
+        try:
+            setattr(detector_parameters, key, value)
+        except (TypeError, cv2.error) as exc:
+            raise ValueError(f"bad value {value!r} for ArUco detector parameter {key!r}: {exc}") from exc
+    return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), detector_parameters)
+
+
+def to_gray(image) -> np.ndarray:
+    """8-bit grayscale view of a BGR (H, W, 3), BGRA (H, W, 4) or gray (H, W) / (H, W, 1) uint8 image."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 2:
+        return image
+    if image.ndim == 3 and image.shape[2] == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim == 3 and image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+    raise ValueError(f"image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {image.shape}")
+
+
+def refine_corners(image: np.ndarray, corners_px, *, search_px: float = 2.5, samples_per_side: int = 10,
+                   min_contrast: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel corners as intersections of the marker's four outer edges.
+
+    ``cv2.cornerSubPix`` (OpenCV's ``CORNER_REFINE_SUBPIX``) pulls the corner of a dark square inwards by 0.15 to
+    0.35 px on small, slightly blurred markers: a bias that makes every marker look smaller and further away. An
+    edge's half-way point between black and white does not move under symmetric blur, so we locate the outer edge
+    of the black border at ``samples_per_side`` places per side (the half-intensity crossing along the edge
+    normal, linearly interpolated), fit a line to each side and intersect neighbouring lines.
+
+    Parameters
+    ----------
+    image : (H, W[, C]) uint8
+        Gray or BGR(A).
+    corners_px : (N, 4, 2) float
+        Detected corners, ArUco order, within about ``search_px / 2`` of the truth.
+    search_px : float or (N,) float
+        Half-length of the intensity profile across each edge. Keep it below a cell of the marker: a longer
+        profile reaches the marker's inner cells or beyond its white margin.
+    samples_per_side : int
+    min_contrast : float
+        Profiles with less grey-level range (occluded or washed-out edges) are ignored.
+
+    Returns
+    -------
+    corners : (N, 4, 2) float64
+        Refined corners; a marker whose edges could not all be measured keeps its input corners.
+    refined : (N,) bool
+    """
+    corners = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    n = len(corners)
+    if n == 0:
+        return corners.copy(), np.zeros(0, bool)
+    start, end = corners, np.roll(corners, -1, axis=1)  # side k runs from corner k to corner k + 1
+    direction = end - start
+    length = np.linalg.norm(direction, axis=2, keepdims=True).clip(1e-9)
+    direction = direction / length
+    clockwise = _signed_area(corners) > 0  # image y points down: a clockwise quad has positive area here
+    outward = np.stack([direction[..., 1], -direction[..., 0]], axis=-1) * np.where(clockwise, 1.0, -1.0)[:, None, None]
+    fractions = np.linspace(0.15, 0.85, samples_per_side)
+    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (n,))
+    steps = 2 * max(5, int(np.ceil(2 * search.max())))
+    unit_offsets = np.linspace(-1.0, 1.0, steps + 1)
+    offsets = search[:, None] * unit_offsets  # (N, K)
+    points = start[:, :, None, :] + (end - start)[:, :, None, :] * fractions[None, None, :, None]  # (N, 4, S, 2)
+    profile_xy = points[..., None, :] + outward[:, :, None, None, :] * offsets[:, None, None, :, None]
+    values = sample_gray(image, profile_xy, border=cv2.BORDER_REPLICATE)
+    low, high = values.min(axis=-1), values.max(axis=-1)
+    level = 0.5 * (low + high)
+    # First crossing of the half level going outwards from the darkest sample: black border to white margin.
+    darkest = values.argmin(axis=-1)
+    k = np.arange(steps + 1)
+    above = (values >= level[..., None]) & (k > darkest[..., None])
+    crossing = np.where(above.any(axis=-1), above.argmax(axis=-1), 0)
+    ok = (high - low >= min_contrast) & (crossing > 0)
+    i1 = np.clip(crossing, 1, steps)
+    v0 = np.take_along_axis(values, (i1 - 1)[..., None], axis=-1)[..., 0]
+    v1 = np.take_along_axis(values, i1[..., None], axis=-1)[..., 0]
+    t = np.clip((level - v0) / np.where(v1 > v0, v1 - v0, 1.0), 0.0, 1.0)
+    shift = (unit_offsets[i1 - 1] + t * (unit_offsets[1] - unit_offsets[0])) * search[:, None, None]
+    edge_points = points + outward[:, :, None, :] * shift[..., None]  # (N, 4, S, 2)
+    lines, fitted = _fit_lines(edge_points, ok)
+    # Corner k joins side k - 1 (ending at it) and side k (starting from it).
+    refined_corners = _intersect(np.roll(lines, 1, axis=1), lines)
+    good = np.all(fitted, axis=1) & np.all(np.isfinite(refined_corners), axis=(1, 2))
+    # Each edge may move by up to search_px across itself, so a corner by up to about twice that.
+    good &= np.all(np.linalg.norm(refined_corners - corners, axis=2) <= 2 * search[:, None], axis=1)
+    return np.where(good[:, None, None], refined_corners, corners), good
+
+
+_GRAY_WEIGHTS = np.array([0.114, 0.587, 0.299])  # B, G, R as cv2.COLOR_BGR2GRAY
+
+
+def sample_gray(image: np.ndarray, xy, *, border: int = cv2.BORDER_CONSTANT) -> np.ndarray:
+    """Grey levels (…) float64 at sub-pixel points ``xy`` (…, 2), bilinear; BGR(A) converted at the samples only.
+
+    Converting a whole 1080p frame to gray costs more than everything done with the few thousand samples
+    tracking needs.
+    """
+    xy = np.asarray(xy)
+    flat = xy.reshape(-1, 2).astype(np.float32)
+    values = cv2.remap(image, flat[:, 0].reshape(1, -1), flat[:, 1].reshape(1, -1), cv2.INTER_LINEAR,
+                       borderMode=border, borderValue=0).astype(np.float64)
+    if values.ndim == 3:  # (1, P, C)
+        values = values[..., :3] @ _GRAY_WEIGHTS
+    return values.reshape(xy.shape[:-1])
+
+
+def _signed_area(quads: np.ndarray) -> np.ndarray:
+    x, y = quads[..., 0], quads[..., 1]
+    return 0.5 * np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
+
+
+def _fit_lines(points: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total-least-squares lines ``(a, b, c)``, ``a x + b y = c`` with ``a² + b² = 1``, through the ok points of each
+    side, refitted once without points more than 0.5 px off; (N, 4, 3) and whether each side had 3 points."""
+    weights = ok.astype(np.float64)
+    for _ in range(2):
+        count = weights.sum(axis=-1)
+        mean = np.einsum("nks,nksd->nkd", weights, points) / count.clip(1)[..., None]
+        centred = (points - mean[..., None, :]) * weights[..., None]
+        scatter = np.einsum("nksi,nksj->nkij", centred, points - mean[..., None, :])
+        _, vectors = np.linalg.eigh(scatter)
+        normal = vectors[..., :, 0]  # smallest eigenvalue: across the line
+        c = np.einsum("nkd,nkd->nk", normal, mean)
+        distance = np.abs(np.einsum("nksd,nkd->nks", points, normal) - c[..., None])
+        weights = (ok & (distance <= 0.5)).astype(np.float64)
+    return np.concatenate([normal, c[..., None]], axis=-1), weights.sum(axis=-1) >= 3
+
+
+def _intersect(line_a: np.ndarray, line_b: np.ndarray) -> np.ndarray:
+    A = np.stack([line_a[..., :2], line_b[..., :2]], axis=-2)  # (..., 2, 2)
+    c = np.stack([line_a[..., 2], line_b[..., 2]], axis=-1)
+    det = np.linalg.det(A)
+    safe = np.abs(det) > 1e-9
+    A = np.where(safe[..., None, None], A, np.eye(2))
+    return np.where(safe[..., None], np.linalg.solve(A, c[..., None])[..., 0], np.nan)
+
+
+def _unpack(corners, ids) -> tuple[np.ndarray, np.ndarray]:
+    if ids is None or len(ids) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 4, 2))
+    return (np.asarray(ids, dtype=np.int64).reshape(-1),
+            np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2))
+
+
+def detect_markers(image, detector: cv2.aruco.ArucoDetector, intrinsics: CameraIntrinsics | None = None, *,
+                   refine: bool = True) -> MarkerDetections:
+    """Detect markers in the whole image.
+
+    Parameters
+    ----------
+    image : (H, W[, C]) uint8
+        Distorted colour (BGR) or gray image.
+    detector : cv2.aruco.ArucoDetector
+    intrinsics : CameraIntrinsics, optional
+        Used to undistort the corners; must match the image size.
+    refine : bool
+        Refine the corners on the marker edges (:func:`refine_corners`).
+    """
+    gray = to_gray(image)
+    if intrinsics is not None:
+        intrinsics.check_image(gray)
+    corners, ids, _ = detector.detectMarkers(gray)
+    ids, corners = _unpack(corners, ids)
+    if refine:
+        corners, _ = refine_corners(gray, corners)
+    return MarkerDetections.from_corners(ids, corners, intrinsics, full_frame=True)
+
+
+def regions_around(corners_px, image_size: tuple[int, int], *, padding_px: float = 16.0,
+                   padding_fraction: float = 0.5) -> np.ndarray:
+    """Padded, clipped, merged boxes around quadrilaterals.
+
+    Parameters
+    ----------
+    corners_px : (M, 4, 2) float
+        Expected corner pixels; rows with any non-finite value are skipped.
+    image_size : (width, height)
+    padding_px, padding_fraction : float
+        Each box grows by ``padding_px + padding_fraction * side`` on every side, ``side`` being the larger
+        extent of the quadrilateral: room for motion between frames and for the marker's white margin.
+
+    Returns
+    -------
+    (K, 4) int64
+        Boxes ``(x0, y0, x1, y1)``, end-exclusive, overlapping boxes merged into their union.
+    """
+    corners = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    corners = corners[np.all(np.isfinite(corners), axis=(1, 2))]
+    width, height = image_size
+    if len(corners) == 0:
+        return np.zeros((0, 4), np.int64)
+    low, high = corners.min(axis=1), corners.max(axis=1)
+    pad = padding_px + padding_fraction * (high - low).max(axis=1, keepdims=True)
+    low = np.floor(low - pad)
+    high = np.ceil(high + pad) + 1
+    boxes = np.column_stack([low, high])
+    boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, width)
+    boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, height)
+    boxes = boxes[(boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])].astype(np.int64)
+    return _merge_boxes(boxes)
+
+
+def _merge_boxes(boxes: np.ndarray) -> np.ndarray:
+    boxes = [list(b) for b in boxes]
+    merged = True
+    while merged and len(boxes) > 1:
+        merged = False
+        out: list[list[int]] = []
+        for box in boxes:
+            for other in out:
+                if box[0] < other[2] and other[0] < box[2] and box[1] < other[3] and other[1] < box[3]:
+                    other[:] = [min(box[0], other[0]), min(box[1], other[1]),
+                                max(box[2], other[2]), max(box[3], other[3])]
+                    merged = True
+                    break
+            else:
+                out.append(box)
+        boxes = out
+    return np.array(boxes, dtype=np.int64).reshape(-1, 4)
+
+
+def _pack(sizes: np.ndarray, max_width: int) -> tuple[np.ndarray, int, int]:
+    """Shelf-pack (w, h) rectangles: their top-left offsets in a canvas, and the canvas size."""
+    order = np.argsort(-sizes[:, 1], kind="stable")
+    offsets = np.zeros((len(sizes), 2), np.int64)
+    x = y = shelf = 0
+    canvas_width = 0
+    for i in order:
+        w, h = sizes[i]
+        if x > 0 and x + w + _MOSAIC_GAP_PX > max_width:
+            x, y, shelf = 0, y + shelf + _MOSAIC_GAP_PX, 0
+        offsets[i] = (x + _MOSAIC_GAP_PX, y + _MOSAIC_GAP_PX)
+        x += w + _MOSAIC_GAP_PX
+        shelf = max(shelf, h)
+        canvas_width = max(canvas_width, x + _MOSAIC_GAP_PX)
+    return offsets, canvas_width, y + shelf + 2 * _MOSAIC_GAP_PX
+
+
+def _mosaic_width(sizes: np.ndarray) -> int:
+    # Squarish: shelves of similar heights then waste little, and the blank canvas is scanned too.
+    padded = sizes + _MOSAIC_GAP_PX
+    return int(max(padded[:, 0].max() + _MOSAIC_GAP_PX, np.ceil(1.15 * np.sqrt(np.prod(padded, axis=1).sum()))))
+
+
+def detect_markers_in_regions(image: np.ndarray, detector: cv2.aruco.ArucoDetector, boxes: np.ndarray, *,
+                              refine: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Detect markers inside boxes of one image with a single detector call.
+
+    The crops are packed into a mosaic separated by blank gaps (only the mosaic is converted to gray); each
+    detection maps back to the crop its centre falls in. Markers cut by a box edge are not found: pad the boxes
+    (:func:`regions_around`).
+
+    Parameters
+    ----------
+    image : (H, W[, C]) uint8
+        BGR, BGRA or gray.
+    detector : cv2.aruco.ArucoDetector
+    boxes : (K, 4) int
+        ``(x0, y0, x1, y1)``, end-exclusive, inside the image.
+    refine : bool
+        Refine the corners on the marker edges (:func:`refine_corners`).
+
+    Returns
+    -------
+    ids : (N,) int64
+    corners_px : (N, 4, 2) float64
+        Corner pixels in ``image`` coordinates.
+    """
+    boxes = np.asarray(boxes, dtype=np.int64).reshape(-1, 4)
+    if len(boxes) == 0:
+        return _unpack(None, None)
+    sizes = np.column_stack([boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]])
+    offsets, canvas_w, canvas_h = _pack(sizes, _mosaic_width(sizes))
+    canvas = np.full((canvas_h, canvas_w) + image.shape[2:], 255, np.uint8)
+    for (x0, y0, x1, y1), (ox, oy) in zip(boxes, offsets):
+        canvas[oy:oy + y1 - y0, ox:ox + x1 - x0] = image[y0:y1, x0:x1]
+    canvas = to_gray(canvas)
+    corners, ids, _ = detector.detectMarkers(canvas)
+    ids, corners = _unpack(corners, ids)
+    if len(ids) == 0:
+        return ids, corners
+    if refine:
+        corners, _ = refine_corners(canvas, corners)
+    centres = corners.mean(axis=1)
+    inside = ((centres[:, None, 0] >= offsets[None, :, 0]) & (centres[:, None, 0] < offsets[None, :, 0] + sizes[:, 0])
+              & (centres[:, None, 1] >= offsets[None, :, 1]) & (centres[:, None, 1] < offsets[None, :, 1] + sizes[:, 1]))
+    found = inside.any(axis=1)
+    crop = inside.argmax(axis=1)
+    shift = (boxes[crop, :2] - offsets[crop]).astype(np.float64)
+    return ids[found], (corners + shift[:, None, :])[found]
+
+
+def dictionary_codes(dictionary: cv2.aruco.Dictionary) -> np.ndarray:
+    """Every marker of a dictionary as cells (K, n + 2, n + 2) bool with the one-cell black border, True = white,
+    in the printed orientation (top-left cell first)."""
+    cells = dictionary.markerSize + 2
+    count = dictionary.bytesList.shape[0]
+    return np.array([cv2.aruco.generateImageMarker(dictionary, i, cells, borderBits=1) > 127 for i in range(count)])
+
+
+def verify_markers(image: np.ndarray, ids, corners_px, codes: np.ndarray, *, min_contrast: float = 30.0,
+                   max_bit_errors: int = 0) -> np.ndarray:
+    """Does each quadrilateral show the marker it is said to be, in that corner order?
+
+    The cell centres are sampled through the quadrilateral (:func:`quad_lattice`), split at the midpoint between
+    the mean of the cells that should be black and of those that should be white, and compared with the
+    marker's code. A quadrilateral that is not on a marker, on another marker or turned by 90° fails.
+
+    Parameters
+    ----------
+    image : (H, W[, C]) uint8
+        Gray or BGR(A).
+    ids : (N,) int
+    corners_px : (N, 4, 2) float
+        ArUco corner order.
+    codes : (K, n + 2, n + 2) bool
+        :func:`dictionary_codes` of the dictionary.
+    min_contrast : float
+        Least grey-level difference between the black and the white cells.
+    max_bit_errors : int
+        Cells allowed to disagree with the code.
+
+    Returns
+    -------
+    (N,) bool
+    """
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    corners = np.asarray(corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
+    if len(ids) == 0:
+        return np.zeros(0, bool)
+    cells = codes.shape[1]
+    known = (ids >= 0) & (ids < len(codes)) & np.all(np.isfinite(corners), axis=(1, 2))
+    points = quad_lattice(cells) @ np.where(known[:, None, None], corners, -1e6)
+    values = sample_gray(image, points).reshape(len(ids), cells, cells)
+    expected = codes[np.where(known, ids, 0)]
+    white = np.where(expected, values, 0.0).sum(axis=(1, 2)) / expected.sum(axis=(1, 2))
+    black = np.where(~expected, values, 0.0).sum(axis=(1, 2)) / (~expected).sum(axis=(1, 2))
+    errors = np.sum((values > 0.5 * (white + black)[:, None, None]) != expected, axis=(1, 2))
+    return known & (white - black >= min_contrast) & (errors <= max_bit_errors)
+
+
+@functools.lru_cache(maxsize=16)
+def quad_lattice(count: int, scale: float = 1.0) -> np.ndarray:
+    """Bilinear weights (count², 4) of the cell centres of a count × count grid over a quadrilateral.
+
+    ``weights @ corners`` with corners (…, 4, 2) in ArUco order (TL, TR, BR, BL) gives the points (…, count², 2),
+    row by row from the top-left cell; ``scale`` shrinks (< 1) or grows the grid about the centre. Within one
+    marker the perspective is negligible, so bilinear stands in for the homography.
+    """
+    t = ((np.arange(count) + 0.5) / count - 0.5) * scale + 0.5
+    u, v = np.meshgrid(t, t)
+    u, v = u.ravel(), v.ravel()
+    weights = np.stack([(1 - u) * (1 - v), u * (1 - v), u * v, (1 - u) * v], axis=1)
+    weights.setflags(write=False)
+    return weights
+
+
+@dataclass(frozen=True)
+class TrackingParams:
+    """How :class:`TrackingMarkerDetector` spends its time.
+
+    Attributes
+    ----------
+    track_search_px : float
+        How far from its expected place a marker's edges are looked for when tracking it (then refined again
+        within 2.5 px): the prediction error the tracker absorbs without running the detector.
+    padding_px, padding_fraction : float
+        Search margin of the detector around expected markers that tracking lost (see :func:`regions_around`).
+    discovery_grid : (rows, cols)
+        The frame is split into this many tiles; one is scanned per call, so every part of the frame is searched
+        once every ``rows * cols`` frames for markers nothing predicted. (0, 0) turns discovery off.
+    memory_frames : int
+        A marker not found is still looked for where it was last seen during this many frames.
+    min_found_fraction : float
+        If fewer than this fraction of the expected markers are found (or none at all), the whole frame is
+        scanned in the same call.
+    refine_corners : bool
+        Refine detected corners on the marker edges (:func:`refine_corners`).
+    """
+
+    track_search_px: float = 5.0
+    padding_px: float = 8.0
+    padding_fraction: float = 0.5
+    discovery_grid: tuple[int, int] = (8, 4)
+    memory_frames: int = 15
+    min_found_fraction: float = 0.3
+    refine_corners: bool = True
+
+    def __post_init__(self):
+        if not self.track_search_px > 0:
+            raise ValueError(f"track_search_px must be positive, got {self.track_search_px}")
+        if self.padding_px < 0 or self.padding_fraction < 0:
+            raise ValueError(f"padding must be non-negative, got {self.padding_px}, {self.padding_fraction}")
+        grid = tuple(self.discovery_grid)
+        if len(grid) != 2 or not all(isinstance(n, int) and n >= 0 for n in grid) or (0 in grid and grid != (0, 0)):
+            raise ValueError(f"discovery_grid must be two positive integers or (0, 0), got {self.discovery_grid!r}")
+        object.__setattr__(self, "discovery_grid", grid)
+        if not isinstance(self.memory_frames, int) or self.memory_frames < 0:
+            raise ValueError(f"memory_frames must be a non-negative integer, got {self.memory_frames!r}")
+        if not 0.0 <= self.min_found_fraction <= 1.0:
+            raise ValueError(f"min_found_fraction must be in [0, 1], got {self.min_found_fraction}")
+
+
+@dataclass
+class _TrackState:
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # last seen markers…
+    corners_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))  # …where…
+    age: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # …and how many frames ago
+    tile: int = 0
+
+
+class TrackingMarkerDetector:
+    """Marker detection that follows the markers it expects and scans the rest of the frame a tile at a time.
+
+    Per call: every expected marker (given by the caller, e.g. the marker map projected with a predicted pose,
+    or remembered from recent frames) is tracked: its edges are located near the expected corners and its
+    cells are checked against its code (:func:`verify_markers`). Only markers that fail that go to the ArUco
+    detector, in padded regions around them packed into one mosaic (:func:`detect_markers_in_regions`). One
+    tile of the frame is scanned for markers nobody expected. If too few expected markers are found, the whole
+    frame is scanned instead.
+
+    Parameters
+    ----------
+    intrinsics : CameraIntrinsics
+        Of the images to come (their size is checked).
+    dictionary : str or int
+        ArUco dictionary.
+    detector_parameters : mapping, optional
+        ``DetectorParameters`` overrides (see :func:`make_aruco_detector`).
+    params : TrackingParams
+    """
+
+    def __init__(self, intrinsics: CameraIntrinsics, *, dictionary: str | int = "DICT_4X4_50",
+                 detector_parameters: Mapping[str, float | int] | None = None,
+                 params: TrackingParams = TrackingParams()):
+        self.intrinsics = intrinsics
+        self.params = params
+        self.detector = make_aruco_detector(dictionary, detector_parameters)
+        self.codes = dictionary_codes(self.detector.getDictionary())
+        self._cells = self.codes.shape[1]
+        # Regions are small: keep the full frame's minimum marker perimeter in pixels, not relative to the region,
+        # so they neither find smaller markers than a full scan would nor chase tiny candidates.
+        self._min_perimeter_px = self.detector.getDetectorParameters().minMarkerPerimeterRate * max(intrinsics.size)
+        self._region_detector = make_aruco_detector(dictionary, detector_parameters)
+        self._state = _TrackState()
+
+    def reset(self) -> None:
+        """Forget the past (the next call scans the whole frame unless told where to look)."""
+        self._state = _TrackState()
+
+    def detect(self, image, expected_ids=None, expected_corners_px=None) -> MarkerDetections:
+        """Markers in ``image``.
+
+        Parameters
+        ----------
+        image : (H, W[, C]) uint8
+            The distorted colour image (BGR) or its gray version, at the intrinsics' size.
+        expected_ids : (M,) int, optional
+        expected_corners_px : (M, 4, 2) float, optional
+            Markers expected in this frame and where (distorted pixels, ArUco order), e.g. the marker map projected
+            with a predicted pose; rows with non-finite corners are ignored. Markers seen in recent frames are
+            expected too.
+        """
+        image = np.asarray(image)
+        to_gray(image[:1, :1])  # checks dtype and channels without converting the whole frame
+        self.intrinsics.check_image(image)
+        ids, corners, expected_count = self._expected(expected_ids, expected_corners_px)
+        if len(ids) == 0:
+            return self._remember(self._full_frame(image))
+        found_ids, found_corners, lost = self._track(image, ids, corners)
+        if np.any(lost):
+            boxes = regions_around(corners[lost], self.intrinsics.size, padding_px=self.params.padding_px,
+                                   padding_fraction=self.params.padding_fraction)
+            more_ids, more_corners = self._detect(image, boxes)
+            new = ~_near_any(more_corners, found_corners)
+            found_ids = np.concatenate([found_ids, more_ids[new]])
+            found_corners = np.concatenate([found_corners, more_corners[new]])
+        if len(found_ids) == 0 or len(found_ids) < self.params.min_found_fraction * expected_count:
+            return self._remember(self._full_frame(image))
+        found_ids, found_corners = self._add_discoveries(image, found_ids, found_corners)
+        return self._remember(MarkerDetections.from_corners(found_ids, found_corners, self.intrinsics,
+                                                            full_frame=False))
+
+    # --- steps -------------------------------------------------------------------------------------
+
+    def _expected(self, expected_ids, expected_corners_px) -> tuple[np.ndarray, np.ndarray, int]:
+        """Expected markers (the caller's, then remembered ones the caller did not mention) and how many of them
+        should be found: the caller's and those seen in the previous frame."""
+        if expected_ids is None:
+            ids, corners = np.zeros(0, np.int64), np.zeros((0, 4, 2))
+        else:
+            ids = np.asarray(expected_ids, dtype=np.int64).reshape(-1)
+            corners = np.asarray(expected_corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
+            keep = np.all(np.isfinite(corners), axis=(1, 2))
+            ids, corners = ids[keep], corners[keep]
+        remembered = ~np.isin(self._state.ids, ids)
+        count = len(ids) + np.count_nonzero(remembered & (self._state.age == 0))
+        return (np.concatenate([ids, self._state.ids[remembered]]),
+                np.concatenate([corners, self._state.corners_px[remembered]]), int(count))
+
+    def _track(self, image, ids, corners):
+        cell_px = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=2).min(axis=1) / self._cells
+        search = np.clip(0.9 * cell_px, 1.5, self.params.track_search_px)
+        tracked, ok = refine_corners(image, corners, search_px=search)
+        # Profiles taken across a badly predicted edge measure it less well: measure again where it moved.
+        again = ok & (np.linalg.norm(tracked - corners, axis=2).max(axis=1) > 1.0)
+        if np.any(again):
+            tracked[again], ok[again] = refine_corners(image, tracked[again])
+        verified = ok & verify_markers(image, ids, tracked, self.codes)
+        return ids[verified], tracked[verified], ~verified
+
+    def _detect(self, image: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if len(boxes) == 0:
+            return _unpack(None, None)
+        parameters = self._region_detector.getDetectorParameters()
+        # The rate is relative to the mosaic's larger side, only known after packing; an estimate within a few per
+        # cent is enough.
+        parameters.minMarkerPerimeterRate = self._min_perimeter_px / _mosaic_width(boxes[:, 2:] - boxes[:, :2])
+        self._region_detector.setDetectorParameters(parameters)
+        return detect_markers_in_regions(image, self._region_detector, boxes, refine=self.params.refine_corners)
+
+    def _full_frame(self, image: np.ndarray) -> MarkerDetections:
+        self._state.tile = 0
+        return detect_markers(image, self.detector, self.intrinsics, refine=self.params.refine_corners)
+
+    def _add_discoveries(self, image, ids, corners):
+        rows, cols = self.params.discovery_grid
+        if rows == 0:
+            return ids, corners
+        height, width = image.shape[:2]
+        tile = self._state.tile % (rows * cols)
+        self._state.tile = tile + 1
+        row, col = divmod(tile, cols)
+        # Tiles reach into their neighbours below and to the right by more than the largest marker seen, so every
+        # marker lies whole inside one of them.
+        overlap = int(np.ceil(max(32.0, 1.5 * float(np.ptp(corners, axis=1).max(initial=0.0)))))
+        box = np.array([[col * width // cols, row * height // rows,
+                         min(width, (col + 1) * width // cols + overlap),
+                         min(height, (row + 1) * height // rows + overlap)]])
+        found_ids, found_corners = self._detect(image, box)
+        new = ~_near_any(found_corners, corners)
+        return np.concatenate([ids, found_ids[new]]), np.concatenate([corners, found_corners[new]])
+
+    def _remember(self, detections: MarkerDetections) -> MarkerDetections:
+        state = self._state
+        missing = ~_near_any(state.corners_px, detections.corners_px) & (state.age < self.params.memory_frames)
+        state.ids = np.concatenate([detections.ids, state.ids[missing]])
+        state.corners_px = np.concatenate([detections.corners_px, state.corners_px[missing]])
+        state.age = np.concatenate([np.zeros(len(detections), np.int64), state.age[missing] + 1])
+        return detections
+
+
+def _near_any(quads: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """For each quad, does its centre lie within half a side of the centre of one of ``others``?"""
+    if len(quads) == 0 or len(others) == 0:
+        return np.zeros(len(quads), bool)
+    sides = np.ptp(others, axis=1).max(axis=1)
+    distance = np.linalg.norm(quads.mean(axis=1)[:, None] - others.mean(axis=1)[None], axis=2)
+    return np.any(distance < 0.5 * sides[None], axis=1)

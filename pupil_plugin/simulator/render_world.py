@@ -134,7 +134,7 @@ class WorldRenderer:
         self.rng = np.random.default_rng(0) if rng is None else rng
         self.near_m = float(near_m)
         self._depth_scale = min(1.0, depth.fx / color.fx)
-        self._textures: dict[int, list[np.ndarray]] = {}
+        self.scene: Scene | None = None
         self._prepare_maps()
         self._prepare_noise(float(image_noise_std))
         self.set_scene(scene)
@@ -145,6 +145,8 @@ class WorldRenderer:
         """Render ``scene`` from now on (e.g. the same scene with the box moved)."""
         if not isinstance(scene, Scene):
             raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+        if getattr(self, "scene", None) is None or scene.workspace.dictionary != self.scene.workspace.dictionary:
+            self._textures = {}  # textures are per dictionary
         self.scene = scene
         self._dictionary = scene.workspace.aruco_dictionary()
         shade = _AMBIENT + (1 - _AMBIENT) * np.clip(scene.face_normals_world @ scene.light_direction_world, 0, 1)

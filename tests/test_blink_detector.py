@@ -17,10 +17,11 @@ from test_eye_synthetic import (BlinkSpec, deliberate_double_blink, natural_blin
 FPS = 120.0
 
 
-def sample(t, openness, eye=0):
+def sample(t, openness, eye=0, raw=None):
     closure = (1.0 - openness) * 0.3
-    return OpennessSample(t, eye, openness, openness < 0.5, 0.1 + closure, closure, closure, 0.1, (50.0, 50.0),
-                          openness < 0.5)
+    raw = openness if raw is None else raw
+    return OpennessSample(t, eye, openness, openness < 0.5, 0.1 + closure, (1.0 - raw) * 0.3, closure, 0.1,
+                          (50.0, 50.0), openness < 0.5, raw)
 
 
 def square(intervals, *, eye=0, t_end=None, fps=FPS):
@@ -61,6 +62,26 @@ def test_crossing_times_are_interpolated_between_samples():
     blink = of(events, Blink)[0]
     assert blink.onset_s == pytest.approx(1.00625) and blink.offset_s == pytest.approx(1.105)
     assert blink.duration_s == pytest.approx(0.09875)
+
+
+def test_times_come_from_the_unfiltered_crossing_not_the_filtered_one():
+    # The raw openness falls through 0.5 between 0.99 and 1.00 (0.8 → 0.2); the filtered one only between 1.00 and
+    # 1.01. Reopening: raw crosses between 1.20 and 1.21, filtered between 1.21 and 1.22.
+    samples = [sample(0.95 + 0.01 * k, 1.0) for k in range(4)]
+    samples += [sample(0.99, 0.9, raw=0.8), sample(1.00, 0.6, raw=0.2), sample(1.01, 0.3, raw=0.1),
+                sample(1.1, 0.0, raw=0.0), sample(1.2, 0.1, raw=0.3), sample(1.21, 0.4, raw=0.9),
+                sample(1.22, 0.7, raw=1.0), sample(1.23, 1.0)]
+    blink = of(run(BlinkDetector(), samples), Blink)[0]
+    assert blink.onset_s == pytest.approx(0.99 + 0.01 * 0.3 / 0.6)
+    assert blink.offset_s == pytest.approx(1.20 + 0.01 * 0.2 / 0.6)
+
+
+def test_without_a_raw_crossing_the_filtered_one_is_used():
+    samples = [sample(0.0, 1.0, raw=0.4), sample(0.01, 1.0, raw=0.4), sample(0.02, 0.0, raw=0.4),
+               sample(0.1, 0.0, raw=0.4), sample(0.2, 0.0, raw=0.4), sample(0.21, 1.0, raw=0.4),
+               sample(0.22, 1.0, raw=0.4)]
+    blink = of(run(BlinkDetector(), samples), Blink)[0]
+    assert blink.onset_s == pytest.approx(0.015) and blink.offset_s == pytest.approx(0.205)
 
 
 @pytest.mark.parametrize("duration, valid", [(0.025, False), (0.035, True), (0.2, True), (0.345, True),

@@ -63,18 +63,22 @@ def test_a_deliberate_double_blink_is_a_command():
     d = decisions[0]
     assert isinstance(d, CommandDecision) and d and d.reason == "accepted"
     np.testing.assert_allclose(d.target_norm_pos, (0.3, 0.7), atol=0.003)
-    assert d.t_pupil_s == pytest.approx(SECOND.offset_s + 0.1 + 0.3)
+    p = GateParams()
+    assert d.t_pupil_s == pytest.approx(SECOND.offset_s + p.post_lag_s + p.post_window_s)
     assert d.dispersion_before < 0.01 and d.dispersion_after < 0.01
 
 
 def test_no_decision_before_both_streams_pass_the_post_window():
     gate = CommandGate()
+    deadline = SECOND.offset_s + gate.params.post_lag_s + gate.params.post_window_s
     rng = np.random.default_rng(1)
-    for p in gaze(0.0, 2.9, at((0.5, 0.5)), rng=rng):
+    for p in gaze(0.0, deadline - 0.05, at((0.5, 0.5)), rng=rng):
         gate.add_gaze(p)
-    gate.add_blink_events(events_for(FIRST, SECOND), 3.5)
-    assert gate.poll() == []  # gaze stopped at 2.9 < 2.95
-    for p in gaze(2.9, 3.0, at((0.5, 0.5)), rng=rng):
+    gate.add_blink_events(events_for(FIRST, SECOND), deadline - 0.01)
+    assert gate.poll() == []  # neither stream has reached the deadline
+    gate.add_blink_events([], deadline + 0.5)
+    assert gate.poll() == []  # the eye stream has, the gaze stream not yet
+    for p in gaze(deadline - 0.05, deadline + 0.05, at((0.5, 0.5)), rng=rng):
         gate.add_gaze(p)
     assert gate.poll()
 
@@ -113,7 +117,7 @@ def test_eye_still_closed_at_decision_time_is_refused():
     rng = np.random.default_rng(6)
     for p in gaze(0.0, 4.0, at((0.5, 0.5)), rng=rng):
         gate.add_gaze(p)
-    gate.add_blink_events(events_for(FIRST, SECOND) + [ClosureOnset(2.8)], 3.0)
+    gate.add_blink_events(events_for(FIRST, SECOND) + [ClosureOnset(2.8)], 3.2)
     d = gate.poll()[0]
     assert not d and "closed again" in d.reason
 
@@ -154,7 +158,7 @@ def test_bad_confidence_is_refused():
     rng = np.random.default_rng(10)
     d = replay(CommandGate(), gaze(0.0, 4.0, at((0.5, 0.5)), rng=rng, confidence=0.4), events_for(FIRST, SECOND))[0]
     assert not d and "confident gaze samples" in d.reason
-    points = [GazePoint(p.t_pupil_s, p.norm_pos, 0.3) if 1.0 < p.t_pupil_s < 1.6 and k % 3 else p
+    points = [GazePoint(p.t_pupil_s, p.norm_pos, 0.3) if 0.9 < p.t_pupil_s < 1.9 and k % 3 else p
               for k, p in enumerate(gaze(0.0, 4.0, at((0.5, 0.5)), rng=rng))]
     d = replay(CommandGate(), points, events_for(FIRST, SECOND))[0]
     assert not d and "confidence too low" in d.reason
@@ -167,7 +171,7 @@ def test_missing_gaze_times_out():
         gate.add_gaze(p)
     gate.add_blink_events(events_for(FIRST, SECOND), 3.0)
     assert gate.poll() == []
-    gate.add_blink_events([], 4.0)
+    gate.add_blink_events([], 4.2)  # past the deadline (3.05 s) + the 1 s timeout
     d = gate.poll()[0]
     assert not d and d.reason == "no gaze data after the double blink"
 

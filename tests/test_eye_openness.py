@@ -182,7 +182,8 @@ def test_sample_round_trips_through_msgpack():
 
 
 @pytest.mark.parametrize("change", [{"t_pupil_s": math.nan}, {"eye_id": 3}, {"eye_id": True}, {"is_closed": 1},
-                                    {"centre_px": [1.0]}, {"openness": 1.5}, {"shade": "x"}])
+                                    {"centre_px": [1.0]}, {"openness": 1.5}, {"shade": "x"}, {"radius_px": 0},
+                                    {"openness_raw": -0.1}])
 def test_sample_from_bad_dict_raises(change):
     _, samples = _run_blinks([], duration=0.05)
     data = {**samples[0].to_dict(), **change}
@@ -199,3 +200,57 @@ def test_refilter_with_the_same_params_reproduces_the_live_stream():
         assert a.closure == pytest.approx(b.closure, abs=1e-12) and a.is_closed == b.is_closed
     stricter = refilter_openness(samples, OpennessParams(shade_threshold=0.3))
     assert sum(s.is_closed for s in stricter) < sum(s.is_closed for s in samples)
+
+
+def _pupil_image(pupil_radius, *, n=192, centre=(96, 96), pupil=28, iris=108, ellipse_minor=None):
+    yy, xx = np.mgrid[0:n, 0:n]
+    img = np.full((n, n), iris, np.uint8)
+    minor = pupil_radius if ellipse_minor is None else ellipse_minor
+    inside = ((xx - centre[0]) / minor) ** 2 + ((yy - centre[1]) / pupil_radius) ** 2 <= 1.0
+    img[inside] = pupil
+    return img
+
+
+def test_disc_radius_follows_the_detected_pupil():
+    eo = EyeOpenness()
+    s = eo.update(_pupil_image(8), (96, 96), 0.95, 0.0, axes_px=(16.0, 16.0))
+    assert s.radius_px == round(0.8 * 8)
+    assert s.shade * 255 == pytest.approx(28, abs=0.5)  # only pupil pixels in the disc
+    big = eo.update(_pupil_image(30), (96, 96), 0.95, 0.01, axes_px=(60.0, 60.0))
+    assert big.radius_px == 10  # capped at shade_window_size_px (Table 6)
+    tiny = eo.update(_pupil_image(2), (96, 96), 0.95, 0.02, axes_px=(2.0, 2.0))
+    assert tiny.radius_px == 2
+    held = eo.update(_pupil_image(2), (0, 0), 0.0, 0.03, axes_px=(0.0, 0.0))
+    assert held.radius_px == 2 and held.centre_held
+    assert EyeOpenness(OpennessParams(pupil_radius_fraction=0.0)).update(
+        _pupil_image(8), (96, 96), 0.95, 0.0, axes_px=(16.0, 16.0)).radius_px == 10
+    assert EyeOpenness().update(_pupil_image(8), (96, 96), 0.95, 0.0).radius_px == 10  # no axes: Table 6
+
+
+def test_a_foreshortened_pupil_does_not_look_like_a_closed_eye():
+    # Gaze turning away: the pupil ellipse narrows to 3.5 px semi-minor; a fixed 10 px disc fills with iris.
+    round_pupil, narrow = _pupil_image(8), _pupil_image(8, ellipse_minor=3.5)
+    adaptive, fixed = EyeOpenness(), EyeOpenness(OpennessParams(pupil_radius_fraction=0.0))
+    for k in range(10):
+        adaptive.update(round_pupil, (96, 96), 0.95, k / 120, axes_px=(16.0, 16.0))
+        fixed.update(round_pupil, (96, 96), 0.95, k / 120, axes_px=(16.0, 16.0))
+    a = adaptive.update(narrow, (96, 96), 0.95, 0.1, axes_px=(7.0, 16.0))
+    f = fixed.update(narrow, (96, 96), 0.95, 0.1, axes_px=(7.0, 16.0))
+    # Fixed disc: 317 px of which 201 → 88 pupil: (88·28 + 229·108)/317 − (201·28 + 116·108)/317 ≈ 28 grey levels,
+    # past half the threshold, where the baseline stops following. The adaptive disc stays inside the pupil.
+    assert 0.5 * 0.15 < f.closure_raw == pytest.approx(28.3 / 255, abs=0.01)
+    assert abs(a.closure_raw) < 0.01
+
+
+def test_a_pupil_seen_confidently_resets_a_baseline_that_reads_closed():
+    eo = EyeOpenness(OpennessParams(pupil_radius_fraction=0.0))
+    dark, brighter = np.full((40, 40), 30, np.uint8), np.full((40, 40), 100, np.uint8)  # a lighting jump
+    eo.update(dark, (20, 20), 0.95, 0.0)
+    states = [eo.update(brighter, (20, 20), 0.95, 0.01 * k) for k in range(1, 50)]
+    closed_for = sum(s.is_closed for s in states) * 0.01
+    assert 0.25 <= closed_for <= 0.35  # baseline_reset_s = 0.3
+    assert not states[-1].is_closed and states[-1].baseline * 255 == pytest.approx(100)
+    # a real closure (pupil not detected) is never reset, however long
+    eo2 = EyeOpenness(OpennessParams(pupil_radius_fraction=0.0))
+    eo2.update(dark, (20, 20), 0.95, 0.0)
+    assert all(eo2.update(brighter, (0, 0), 0.0, 0.01 * k).is_closed for k in range(1, 300))

@@ -145,7 +145,8 @@ def openness_stream(times, blinks, rng: np.random.Generator, *, geometry: EyeGeo
         previous = closure
         out.append(OpennessSample(float(t), eye_id, openness_from_closure(closure, threshold), closure > threshold,
                                   PUPIL_GREY / 255 + raw, raw, closure, PUPIL_GREY / 255, geometry.centre,
-                                  bool(visible_pupil_fraction(geometry, row) < 0.35)))
+                                  bool(visible_pupil_fraction(geometry, row) < 0.35),
+                                  openness_from_closure(raw, threshold), int(radius)))
     return out
 
 

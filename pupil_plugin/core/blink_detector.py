@@ -1,8 +1,9 @@
 """Blink state machine: ``is_closed`` → ``blink`` → ``double_blink`` (thesis §4.3, Table 6), one or two eyes.
 
-Fed :class:`~pupil_plugin.core.eye_openness.OpennessSample` s; time comes from the samples. Closure onset and
-offset times are interpolated where the openness crosses 0.5 (the shade threshold, by construction of the openness
-scale), so they are not quantised to the eye frame period.
+Fed :class:`~pupil_plugin.core.eye_openness.OpennessSample` s; time comes from the samples. The state follows the
+low-passed ``is_closed``; the onset and offset *times* are interpolated where the unfiltered openness
+(``openness_raw``) last crossed 0.5 — the shade threshold, by construction of the openness scale — so they carry
+neither the eye frame quantisation nor the filter's lag (~0.7 frame at α = 0.4).
 
 With two eyes the eye counts as closed while *every eye with fresh data* is closed: a wink or one eye's detector
 noise is not a blink, and when one eye's stream stops the other carries on alone. The combined onset is the time
@@ -19,6 +20,7 @@ aborts the closure in progress and the pending pair: what happened in the gap is
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -135,12 +137,15 @@ BlinkEvent = ClosureOnset | Blink | RejectedClosure | DoubleBlink | DetectorRese
 # --- the state machine ----------------------------------------------------------------------------------------------
 
 
+_RECENT = 4  # samples kept per eye to find the unfiltered crossing behind a filtered one
+
+
 @dataclass
 class _EyeTrack:
     closed: bool
     crossing_s: float  # time of this eye's latest open/closed transition
     last_t: float
-    last_openness: float
+    recent: deque  # (t, openness_raw, openness) of the last samples
 
 
 class BlinkDetector:
@@ -193,12 +198,14 @@ class BlinkDetector:
             events = self._abort(t, f"eye{eye} data gap of {t - track.last_t:.3f} s")
             track = None
         if track is None:
-            self._eyes[eye] = _EyeTrack(sample.is_closed, t, t, sample.openness)
+            track = self._eyes[eye] = _EyeTrack(sample.is_closed, t, t, deque(maxlen=_RECENT))
+            track.recent.append((t, sample.openness_raw, sample.openness))
         else:
+            track.recent.append((t, sample.openness_raw, sample.openness))
             if sample.is_closed != track.closed:
-                track.crossing_s = _crossing_time(track.last_t, track.last_openness, t, sample.openness)
+                track.crossing_s = _crossing_time(track.recent, closing=sample.is_closed)
                 track.closed = sample.is_closed
-            track.last_t, track.last_openness = t, sample.openness
+            track.last_t = t
         self._newest_t = max(self._newest_t, t)
         events.extend(self._combine())
         return events
@@ -237,12 +244,22 @@ class BlinkDetector:
         return events
 
 
-def _crossing_time(t0: float, openness0: float, t1: float, openness1: float) -> float:
-    """Time at which openness crossed 0.5 between two samples (linear), or ``t1`` when it cannot be told."""
-    delta = openness0 - openness1
-    if delta == 0.0 or not (min(openness0, openness1) <= 0.5 <= max(openness0, openness1)):
-        return t1
-    return t0 + (openness0 - 0.5) / delta * (t1 - t0)
+def _crossing_time(recent: deque, *, closing: bool) -> float:
+    """When the openness went through 0.5 in this direction, linearly between two samples.
+
+    The latest such crossing of the unfiltered openness among the recent samples; else that of the filtered one
+    between the last two samples; else the last sample's time.
+    """
+    samples = list(recent)
+    for column in (1, 2):
+        pairs = list(zip(samples[:-1], samples[1:]))
+        if column == 2:
+            pairs = pairs[-1:]
+        for (t0, *v0), (t1, *v1) in reversed(pairs):
+            a, b = v0[column - 1], v1[column - 1]
+            if (a > 0.5 >= b) if closing else (a < 0.5 <= b):
+                return t0 + (a - 0.5) / (a - b) * (t1 - t0)
+    return samples[-1][0]
 
 
 # --- scoring against ground truth ------------------------------------------------------------------------------------

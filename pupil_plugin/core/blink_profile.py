@@ -253,7 +253,8 @@ def fit_blink_profile(samples: Sequence[OpennessSample], cues: Sequence[Cue], *,
     largest margin on both sides). The timing windows are then set around the durations and gaps the user
     produced on the correctly answered cues, with margins: ``[0.5·min, 1.3·max + 30 ms]`` for durations and
     ``[0.5·min, 1.3·max + 50 ms]`` for the wait between the two blinks of a double blink (kept from ``base``
-    when there are fewer than 3 answered double cues). Other parameters come from ``base``.
+    when there are fewer than 3 answered double cues), and the command gate's ``min_closure_s`` to 0.75 × the
+    10th percentile of the user's cued closures (within 30–200 ms). Other parameters come from ``base``.
 
     Parameters
     ----------
@@ -315,6 +316,8 @@ def fit_blink_profile(samples: Sequence[OpennessSample], cues: Sequence[Cue], *,
                         maximum_double_blink_wait_s=1.3 * gaps.max() + 0.05)
     else:
         reason = f"double-blink wait kept from the base profile ({len(gaps)} answered double cues, need 3)"
-    profile = replace(base, openness=replace(base.openness, shade_threshold=threshold), blink=blink,
+    # The gate's "deliberate closure" follows this user's own deliberate blinks, with a 25 % margin.
+    gate = replace(base.gate, min_closure_s=float(np.clip(0.75 * np.percentile(durations, 10), 0.03, 0.2)))
+    profile = replace(base, openness=replace(base.openness, shade_threshold=threshold), blink=blink, gate=gate,
                       user=user or base.user, fitted_from=fitted_from or base.fitted_from)
     return ProfileFit(profile, tuple(results), thresholds, scores, reason)

@@ -5,7 +5,8 @@ who commands the arm looks at the target, double-blinks and keeps looking at it;
 between saccades. The gate checks, for each double blink from the blink detector (reasons in ``docs/eye_events.md``):
 
 1. refractory — no command within ``refractory_s`` after the previous accepted one;
-2. closure length — both closures last at least ``min_closure_s`` (off by default; deliberate blinks are longer);
+2. closure length — both closures last at least ``min_closure_s`` (deliberate blinks are longer than the
+   shortest natural ones);
 3. quiet before — no other closure in the ``quiet_before_s`` before the first blink (off by default);
 4. nothing after — no further closure between the second blink and the decision (a triple blink is not a command);
 5. fixation before — over ``min_fixation_before_s`` ending ``fixation_lead_s`` before the first blink, the gaze was
@@ -44,13 +45,13 @@ class GateParams:
 
     enabled: bool = True
     refractory_s: float = 2.0
-    min_closure_s: float = 0.0
+    min_closure_s: float = 0.1
     quiet_before_s: float = 0.0
     min_counted_closure_s: float = 0.03
-    min_fixation_before_s: float = 0.8
+    min_fixation_before_s: float = 1.0
     fixation_lead_s: float = 0.1
     post_lag_s: float = 0.1
-    post_window_s: float = 0.3
+    post_window_s: float = 0.4
     dispersion_threshold: float = 0.07
     max_target_shift: float = 0.05
     min_confidence: float = 0.6

@@ -56,10 +56,12 @@ class GazeSample(GazePoint):
 
 @dataclass(frozen=True)
 class PupilSample(PupilConfidence):
-    """A 2D (or 3D) pupil datum, typed: eye id and the ``ellipse.center`` (column, row) px besides topic/time/conf."""
+    """A 2D (or 3D) pupil datum, typed: eye id, ``ellipse.center`` (column, row) px and ``ellipse.axes`` (full
+    lengths, px; NaN when absent) besides topic / time / confidence."""
 
     eye_id: int = 0
     centre_px: tuple[float, float] = (math.nan, math.nan)
+    axes_px: tuple[float, float] = (math.nan, math.nan)
 
 
 @dataclass(frozen=True)
@@ -147,16 +149,17 @@ def pupil_sample_from_pupil(datum) -> PupilSample | InvalidDatum:
             raise ValueError(f"eye id must be 0 or 1, got {eye_id!r}")
         eye_id = int(eye_id)
         ellipse = datum.get("ellipse")
-        centre = _vector(ellipse.get("center"), 2, "ellipse.center") if isinstance(ellipse, Mapping) else None
+        if not isinstance(ellipse, Mapping):
+            return InvalidDatum("pupil datum has no ellipse")
+        centre = _vector(ellipse.get("center"), 2, "ellipse.center")
+        axes = _vector(ellipse["axes"], 2, "ellipse.axes") if "axes" in ellipse else (math.nan, math.nan)
     except (ValueError, TypeError) as exc:
         return InvalidDatum(f"pupil datum: {exc}")
-    if centre is None:
-        return InvalidDatum("pupil datum has no ellipse.center")
-    return PupilSample(topic, t, confidence, eye_id, centre)
+    return PupilSample(topic, t, confidence, eye_id, centre, axes)
 
 
 def openness_from_eye_frames(frames: Iterable[tuple[float, np.ndarray]], pupil_datums: Iterable, *, eye_id: int,
-                             params: OpennessParams = OpennessParams(),
+                             params: OpennessParams = OpennessParams(), meter: EyeOpenness | None = None,
                              max_time_offset_s: float = 0.002) -> Iterator[OpennessSample | NoOpenness]:
     """Openness of recorded eye frames, with the 2D pupil centres Pupil recorded for them (replay, calibration).
 
@@ -168,6 +171,8 @@ def openness_from_eye_frames(frames: Iterable[tuple[float, np.ndarray]], pupil_d
         ``pupil.pldata`` datums; those of ``eye_id`` with "2d" in the topic are used (the 3D ones when there is
         no 2D datum at all). A frame takes the datum whose timestamp is within ``max_time_offset_s`` of its own
         (Pupil stamps the datum with the frame's time); a frame without one counts as "pupil not detected".
+    meter : EyeOpenness, optional
+        Carry on with this meter's state (a stream read in pieces); a new one from ``params`` otherwise.
     """
     by_kind: dict[bool, list[PupilSample]] = {True: [], False: []}
     for datum in pupil_datums:
@@ -176,7 +181,10 @@ def openness_from_eye_frames(frames: Iterable[tuple[float, np.ndarray]], pupil_d
             by_kind["2d" in sample.topic].append(sample)
     detections = sorted(by_kind[True] or by_kind[False], key=lambda p: p.t_pupil_s)
     times = np.array([p.t_pupil_s for p in detections])
-    meter = EyeOpenness(params, eye_id=eye_id)
+    if meter is None:
+        meter = EyeOpenness(params, eye_id=eye_id)
+    elif meter.eye_id != eye_id:
+        raise ValueError(f"meter is for eye{meter.eye_id}, frames are eye{eye_id}")
     for t, image in frames:
         if image.ndim == 3:
             image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
@@ -184,7 +192,7 @@ def openness_from_eye_frames(frames: Iterable[tuple[float, np.ndarray]], pupil_d
         near = [j for j in (k - 1, k) if 0 <= j < len(times) and abs(times[j] - t) <= max_time_offset_s]
         if near:
             best = detections[min(near, key=lambda j: abs(times[j] - t))]
-            yield meter.update(image, best.centre_px, best.confidence, t)
+            yield meter.update(image, best.centre_px, best.confidence, t, axes_px=best.axes_px)
         else:
             yield meter.update(image, (math.nan, math.nan), 0.0, t)
 

@@ -1,8 +1,16 @@
 """Eye openness per eye frame: the thesis's "shade" (§4.3, Eq. 4.2, Table 6).
 
-The shade is the mean grey inside a disc of ``shade_window_size_px`` pixels (radius) around the 2D pupil centre.
-In infrared eye images the pupil is the darkest feature and eyelid skin is among the brightest, so closing the eye
-*raises* the mean grey in that disc. The normalisation, made explicit here:
+The shade is the mean grey inside a disc around the 2D pupil centre. In infrared eye images the pupil is the darkest
+feature and eyelid skin is among the brightest, so closing the eye *raises* the mean grey in that disc.
+
+The disc radius is ``shade_window_size_px`` (Table 6: 10 px) at most, and ``pupil_radius_fraction`` × the detected
+pupil ellipse's semi-minor axis when the 2D detector gives one: a 10 px disc is larger than the pupil of a 192×192
+eye camera, and once the gaze turns away from the camera the foreshortened pupil leaves iris inside it, which
+brightens the open eye by as much as a closing lid does (seen on the simulator's eye video). Kept inside the pupil,
+the open-eye shade is the pupil's own grey whatever the gaze direction. ``pupil_radius_fraction = 0`` gives the
+thesis's fixed window.
+
+The normalisation, made explicit here:
 
 - ``shade = mean_grey / 255`` — the raw shade, in [0, 1];
 - ``baseline`` — a running estimate of the shade while the eye is open (falls quickly, rises slowly and only while
@@ -13,11 +21,14 @@ In infrared eye images the pupil is the darkest feature and eyelid skin is among
 - ``closure = x̄[k] = (1 - α) x[k] + α x̄[k-1]`` — Eq. 4.2 with ``α = shade_lowpass_alpha``;
 - ``is_closed = closure > shade_threshold`` — the threshold is crossed *upwards* on closing;
 - ``openness = clip(1 - closure / (2 · shade_threshold), 0, 1)`` — 1 open, 0 closed, exactly 0.5 at the threshold,
-  so a detector can interpolate the crossing time on openness alone.
+  so a detector can interpolate the crossing time on openness alone; ``openness_raw`` is the same of
+  ``closure_raw``, for timing crossings without the filter's lag.
 
-The 2D detector reports confidence 0 and centre (0, 0) while the lid covers the pupil; the last centre seen with
-confidence ≥ ``min_centre_confidence`` is held then (``centre_held``), which is exactly where the pupil was when the
-lid came down.
+The 2D detector reports confidence 0 and centre (0, 0) while the lid covers the pupil; the last centre (and disc
+radius) seen with confidence ≥ ``min_centre_confidence`` is held then (``centre_held``), which is exactly where the
+pupil was when the lid came down. The other way round, a pupil the 2D detector keeps seeing confidently for
+``baseline_reset_s`` while the shade says "closed" means the eye is open and the scene got brighter (a glint, a
+lighting change): the baseline is reset to the current shade.
 
 Cost: one small crop and a precomputed disc mask per frame, no full-frame operation (``benchmarks/bench_eye_openness.py``).
 """
@@ -43,6 +54,7 @@ __all__ = [
 ]
 
 _MAX_DT_S = 1.0  # a longer gap in a stream does not mean the baseline may move further
+_MIN_RADIUS_PX = 2  # a smaller disc is a handful of pixels: sensor noise would dominate the mean
 
 
 def check_param(obj, name: str, *, low: float | None = None, high: float | None = None,
@@ -70,7 +82,10 @@ class OpennessParams:
     Parameters
     ----------
     shade_window_size_px : int
-        Radius of the disc around the pupil centre (Table 6: 10 px; the thesis figures call it a radius).
+        Largest radius of the disc around the pupil centre (Table 6: 10 px; the thesis figures call it a radius).
+    pupil_radius_fraction : float
+        Disc radius as a fraction of the detected pupil's semi-minor axis (capped at ``shade_window_size_px``,
+        at least 2 px); 0 = always ``shade_window_size_px``.
     shade_lowpass_alpha : float
         Weight of the previous filtered value in Eq. 4.2, in [0, 1).
     shade_threshold : float
@@ -79,14 +94,19 @@ class OpennessParams:
         2D pupil confidence needed to trust (and move to) a new centre; below it the last good centre is held.
     baseline_rise_time_s, baseline_fall_time_s : float
         Time constants of the open-eye baseline: slow upwards (never follows a closing lid), fast downwards.
+    baseline_reset_s : float
+        A pupil detected confidently without a break for this long while the shade reads "closed" resets the
+        baseline (the eye is evidently open).
     """
 
     shade_window_size_px: int = 10
     shade_lowpass_alpha: float = 0.4
     shade_threshold: float = 0.15
     min_centre_confidence: float = 0.6
+    pupil_radius_fraction: float = 0.8
     baseline_rise_time_s: float = 5.0
     baseline_fall_time_s: float = 0.25
+    baseline_reset_s: float = 0.3
 
     def __post_init__(self):
         size = self.shade_window_size_px
@@ -96,6 +116,8 @@ class OpennessParams:
         check_param(self, "shade_lowpass_alpha", low=0.0, high=1.0, high_open=True)
         check_param(self, "shade_threshold", low=0.0, high=1.0, low_open=True, high_open=True)
         check_param(self, "min_centre_confidence", low=0.0, high=1.0)
+        check_param(self, "pupil_radius_fraction", low=0.0, high=1.0)
+        check_param(self, "baseline_reset_s", low=0.0, low_open=True)
         check_param(self, "baseline_rise_time_s", low=0.0, low_open=True)
         check_param(self, "baseline_fall_time_s", low=0.0, low_open=True)
 
@@ -110,8 +132,9 @@ class OpennessSample:
     """Openness of one eye frame.
 
     ``shade`` is the raw mean grey / 255 in the disc, ``closure_raw`` and ``closure`` the normalised signal before
-    and after the low-pass (module docstring); ``centre_px`` is the (column, row) pixel centre used, ``centre_held``
-    says it was the last good centre rather than this frame's detection.
+    and after the low-pass, ``openness_raw`` the openness of ``closure_raw`` (module docstring); ``centre_px`` is
+    the (column, row) pixel centre used, ``radius_px`` the disc radius, ``centre_held`` says the centre was the
+    last good one rather than this frame's detection.
     """
 
     t_pupil_s: float
@@ -124,6 +147,8 @@ class OpennessSample:
     baseline: float
     centre_px: tuple[float, float]
     centre_held: bool
+    openness_raw: float = 1.0
+    radius_px: int = 10
 
     def __bool__(self) -> bool:
         return True
@@ -135,6 +160,7 @@ class OpennessSample:
             "is_closed": bool(self.is_closed), "shade": float(self.shade), "closure_raw": float(self.closure_raw),
             "closure": float(self.closure), "baseline": float(self.baseline),
             "centre_px": [float(self.centre_px[0]), float(self.centre_px[1])], "centre_held": bool(self.centre_held),
+            "openness_raw": float(self.openness_raw), "radius_px": int(self.radius_px),
         }
 
     @classmethod
@@ -143,7 +169,7 @@ class OpennessSample:
         if not isinstance(data, Mapping):
             raise ValueError(f"an openness sample must be a mapping, got {type(data).__name__}")
         values = {}
-        for key in ("t_pupil_s", "openness", "shade", "closure_raw", "closure", "baseline"):
+        for key in ("t_pupil_s", "openness", "shade", "closure_raw", "closure", "baseline", "openness_raw"):
             value = data.get(key)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"openness sample {key!r} must be a finite number, got {value!r}")
@@ -159,9 +185,13 @@ class OpennessSample:
         if not isinstance(centre, (list, tuple)) or len(centre) != 2 or not all(
                 isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in centre):
             raise ValueError(f"openness sample 'centre_px' must be two finite numbers, got {centre!r}")
-        if not 0.0 <= values["openness"] <= 1.0:
-            raise ValueError(f"openness sample 'openness' must be in [0, 1], got {values['openness']}")
-        return cls(eye_id=eye_id, centre_px=(float(centre[0]), float(centre[1])), **values)
+        for key in ("openness", "openness_raw"):
+            if not 0.0 <= values[key] <= 1.0:
+                raise ValueError(f"openness sample {key!r} must be in [0, 1], got {values[key]}")
+        radius = data.get("radius_px")
+        if isinstance(radius, bool) or not isinstance(radius, int) or radius < 1:
+            raise ValueError(f"openness sample 'radius_px' must be a positive int, got {radius!r}")
+        return cls(eye_id=eye_id, centre_px=(float(centre[0]), float(centre[1])), radius_px=radius, **values)
 
 
 @dataclass(frozen=True)
@@ -208,15 +238,28 @@ class EyeOpenness:
             raise ValueError(f"eye_id must be 0 or 1, got {eye_id!r}")
         self.params = params
         self.eye_id = int(eye_id)
-        self._radius = params.shade_window_size_px
-        self._mask_u8 = disc_mask(self._radius).astype(np.uint8)
+        self._masks = {r: disc_mask(r).astype(np.uint8) for r in range(1, params.shade_window_size_px + 1)}
         self.reset()
 
     def reset(self) -> None:
         self._centre: tuple[float, float] | None = None
+        self._radius = self.params.shade_window_size_px
         self._baseline: float | None = None
         self._closure: float | None = None
         self._last_t: float | None = None
+        self._seen_closed_since: float | None = None  # since when a confidently seen pupil reads "closed"
+
+    def _radius_from_axes(self, axes_px) -> int:
+        p = self.params
+        if p.pupil_radius_fraction == 0.0 or axes_px is None:
+            return p.shade_window_size_px
+        try:
+            semi_minor = 0.5 * min(float(axes_px[0]), float(axes_px[1]))
+        except (TypeError, ValueError, IndexError):
+            return self._radius
+        if not math.isfinite(semi_minor) or semi_minor <= 0.0:
+            return self._radius
+        return int(min(p.shade_window_size_px, max(_MIN_RADIUS_PX, round(p.pupil_radius_fraction * semi_minor))))
 
     def _mean_grey(self, image: np.ndarray, centre: tuple[float, float]) -> float:
         r = self._radius
@@ -226,11 +269,12 @@ class EyeOpenness:
         y0, y1 = max(cy - r, 0), min(cy + r + 1, h)
         if x0 >= x1 or y0 >= y1:
             return math.nan
-        mask = self._mask_u8[y0 - (cy - r):y1 - (cy - r), x0 - (cx - r):x1 - (cx - r)]
+        mask = self._masks[r][y0 - (cy - r):y1 - (cy - r), x0 - (cx - r):x1 - (cx - r)]
         # cv2.mean on the crop with the disc mask is one C call: a few microseconds whatever the image size.
         return cv2.mean(image[y0:y1, x0:x1], mask)[0]
 
-    def update(self, image, centre_px, confidence: float, t_pupil_s: float) -> OpennessSample | NoOpenness:
+    def update(self, image, centre_px, confidence: float, t_pupil_s: float, *,
+               axes_px=None) -> OpennessSample | NoOpenness:
         """Openness of one eye frame.
 
         Parameters
@@ -244,6 +288,9 @@ class EyeOpenness:
             the last good centre is used.
         t_pupil_s : float
             Frame timestamp, Pupil time.
+        axes_px : (2,) float, optional
+            The 2D pupil ellipse's full axis lengths (``ellipse.axes``); sets the disc radius when the detection
+            is confident (``pupil_radius_fraction``).
         """
         image = _check_image(image)
         t = float(t_pupil_s)
@@ -261,7 +308,8 @@ class EyeOpenness:
                  and 0.0 <= cx < w and 0.0 <= cy < h)
         if fresh:
             self._centre = (cx, cy)
-        elif self._centre is None:
+            self._radius = self._radius_from_axes(axes_px)
+        if self._centre is None:
             return NoOpenness(t, self.eye_id, "no confident pupil centre seen yet")
         centre = self._centre
         mean_grey = self._mean_grey(image, centre)
@@ -281,6 +329,14 @@ class EyeOpenness:
             self._baseline += (1.0 - math.exp(-dt / self.params.baseline_fall_time_s)) * closure_raw
         elif fresh and closure_raw < 0.5 * threshold:
             self._baseline += (1.0 - math.exp(-dt / self.params.baseline_rise_time_s)) * closure_raw
+        # A pupil seen confidently the whole time the shade reads "closed" (not just while a lid passes it).
+        contradiction = fresh and closure_raw >= 0.5 * threshold
+        if not contradiction:
+            self._seen_closed_since = None
+        elif self._seen_closed_since is None:
+            self._seen_closed_since = t
+        elif t - self._seen_closed_since >= self.params.baseline_reset_s:
+            self._baseline, closure_raw, self._closure, self._seen_closed_since = shade, 0.0, 0.0, None
 
         alpha = self.params.shade_lowpass_alpha
         closure = closure_raw if self._closure is None else (1.0 - alpha) * closure_raw + alpha * self._closure
@@ -289,6 +345,7 @@ class EyeOpenness:
             t_pupil_s=t, eye_id=self.eye_id, openness=openness_from_closure(closure, threshold),
             is_closed=closure > threshold, shade=shade, closure_raw=closure_raw, closure=closure,
             baseline=self._baseline, centre_px=centre, centre_held=not fresh,
+            openness_raw=openness_from_closure(closure_raw, threshold), radius_px=self._radius,
         )
 
 
@@ -307,5 +364,6 @@ def refilter_openness(samples: Iterable[OpennessSample], params: OpennessParams)
         closure = s.closure_raw if prev is None else (1.0 - alpha) * s.closure_raw + alpha * prev
         previous[s.eye_id] = closure
         out.append(replace(s, closure=closure, is_closed=closure > threshold,
-                           openness=openness_from_closure(closure, threshold)))
+                           openness=openness_from_closure(closure, threshold),
+                           openness_raw=openness_from_closure(s.closure_raw, threshold)))
     return out

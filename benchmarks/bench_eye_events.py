@@ -1,0 +1,212 @@
+"""Eye-event accuracy on simulated eye video: blinks (ours vs Pupil's detector), false and missed commands.
+
+The streams come from the simulator's own parts (``pupil_plugin.simulator``): blink kinematics and schedules
+(``blinks``), the IR eye camera that renders every eye frame (``eye_camera``), and the gaze model with Pupil's 2D /
+3D pupil and gaze datums, confidence dips and all (``gaze``). Every eye frame is rendered and goes through the real
+path: ``openness_from_eye_frames`` (shade on the frame with Pupil's 2D centre) → ``EyeEventDetector``; gaze datums
+go through ``gaze_sample_from_pupil``. Pupil's blink detector gets the same 2D datums, one batch per world frame
+(30 Hz) as in Capture. Ground truth: the simulator's closure intervals (lid past half closure).
+
+Scenarios (until the simulator's recorded scenarios exist, built here from the same parts):
+
+- ``natural``: ``--natural-minutes`` (30) of looking around a table (fixations ~ gamma, mean ``--fixation-mean-s``)
+  with natural blinking only (Poisson, 17/min, 15 % close pairs): every command is a false command;
+- ``natural-long-fixations``: the same with long, still fixations (mean 2.5 s) — the hard case for the gate;
+- ``commanded``: ``--commands`` (70, as thesis Figure 30) attempts of fixate a target 1.2–2 s, double blink,
+  keep looking 0.8–1.2 s, natural blinking in between.
+
+    python -m benchmarks.bench_eye_events [--natural-minutes 30] [--commands 70] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from pupil_plugin.core.blink_detector import Blink, score_intervals
+from pupil_plugin.core.blink_profile import BlinkProfile
+from pupil_plugin.core.command_gate import GateParams
+from pupil_plugin.core.eye_events import (EyeEventDetector, gaze_sample_from_pupil, openness_from_eye_frames,
+                                          pupil_sample_from_pupil)
+from pupil_plugin.core.eye_openness import EyeOpenness
+from pupil_plugin.core.pupil_blink_baseline import PupilBlinkBaseline, merge_blink_events
+from pupil_plugin.simulator.blinks import (Blink as SimBlink, closure_at, closure_intervals, commanded_double_blink,
+                                           merge_schedules, natural_blinks)
+from pupil_plugin.simulator.eye_camera import EyeCamera
+from pupil_plugin.simulator.gaze import Fixation, GazeNoise, gaze_datums, gaze_trace, observe_pupil, pupil_datums
+from pupil_plugin.simulator.head_motion import TABLE_CENTER_M, StaticHead, default_head_pose
+from pupil_plugin.simulator.world_camera import d435
+
+EYE_FPS = 120.0
+WORLD_FPS = 30.0
+_CHUNK_S = 60.0
+_MATCH_TOLERANCE_S = 0.05  # overlap slack for P/R/F1, the same for both detectors
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    duration_s: float
+    blinks: list[SimBlink]
+    fixations: list[Fixation]
+    commanded: list[tuple[SimBlink, SimBlink]]
+
+
+def _table_point(rng: np.random.Generator) -> np.ndarray:
+    return TABLE_CENTER_M + np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.3), 0.0])
+
+
+def natural_scenario(duration_s: float, rng: np.random.Generator, *, mean_fixation_s: float,
+                     name: str = "natural") -> Scenario:
+    fixations, t = [], 0.0
+    while t < duration_s:
+        length = max(0.08, rng.gamma(3.0, mean_fixation_s / 3.0))
+        fixations.append(Fixation(t, t + length, _table_point(rng), f"p{len(fixations)}"))
+        t += length
+    return Scenario(name, duration_s, natural_blinks(0.5, duration_s - 0.5, rng=rng), fixations, [])
+
+
+def commanded_scenario(n_commands: int, rng: np.random.Generator) -> Scenario:
+    fixations, commanded, t = [], [], 0.0
+    for k in range(n_commands):
+        first_onset = t + rng.uniform(1.2, 2.0)
+        pair = commanded_double_blink(first_onset, rng=rng, group=k)
+        end = pair[1].t_end_s + rng.uniform(0.8, 1.2)
+        fixations.append(Fixation(t, end, _table_point(rng), f"target{k}"))
+        commanded.append((pair[0], pair[1]))
+        t = end
+    natural = natural_blinks(0.5, t, rng=rng, first_group=n_commands)
+    blinks = merge_schedules([b for pair in commanded for b in pair], natural)
+    return Scenario("commanded", t + 0.5, blinks, fixations, commanded)
+
+
+def _batches(items, t0: float, t1: float):
+    """Split time-sorted items into world-frame batches between t0 and t1."""
+    times = np.array([item.t_pupil_s for item in items])
+    edges = np.arange(t0, t1 + 1.0 / WORLD_FPS, 1.0 / WORLD_FPS)
+    cuts = np.searchsorted(times, edges)
+    return [items[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
+
+
+def run_scenario(scenario: Scenario, *, seed: int, resolution: int = 192, noise: GazeNoise = GazeNoise()) -> dict:
+    rng = np.random.default_rng(seed)
+    camera = EyeCamera(0, resolution=resolution, seed=seed)
+    world = d435().color
+    head = StaticHead(default_head_pose(2.0))
+    gated = EyeEventDetector()
+    ungated = EyeEventDetector(BlinkProfile(gate=GateParams(enabled=False)))
+    baseline = PupilBlinkBaseline()
+    meter = EyeOpenness(gated.profile.openness, eye_id=0)  # one meter across chunks: the stream is continuous
+    our_blinks, baseline_events, decisions, ungated_commands = [], [], [], []
+    frames_done, started = 0, time.perf_counter()
+    for c0 in np.arange(0.0, scenario.duration_s, _CHUNK_S):
+        c1 = min(c0 + _CHUNK_S, scenario.duration_s)
+        t = np.arange(np.ceil(c0 * EYE_FPS), np.ceil(c1 * EYE_FPS)) / EYE_FPS
+        trace = gaze_trace(t, head.T_world_camera(t), scenario.fixations, eye_center_camera_m=camera.eye_center_camera_m,
+                           noise=noise, rng=rng)
+        closure = closure_at(t, scenario.blinks)
+        observed = observe_pupil(camera, trace, closure, noise=noise, rng=rng)
+        datums_2d, datums_3d = pupil_datums(camera, observed, t)
+        frames = ((t[i], camera.render(observed.projection, closure, i, noise_index=frames_done + i))
+                  for i in range(len(t)))
+        openness = [s for s in openness_from_eye_frames(frames, datums_2d, eye_id=0, meter=meter) if s]
+        gaze = [g for g in map(gaze_sample_from_pupil, gaze_datums(camera, datums_3d, world)) if g]
+        pupil = [p for p in map(pupil_sample_from_pupil, datums_2d) if p]
+        for o_batch, g_batch, p_batch in zip(_batches(openness, c0, c1), _batches(gaze, c0, c1),
+                                             _batches(pupil, c0, c1)):
+            out = gated.update(o_batch, g_batch)
+            our_blinks += [(e.onset_s, e.offset_s) for e in out.blink_events if isinstance(e, Blink)]
+            decisions += out.decisions
+            ungated_commands += ungated.update(o_batch, g_batch).commands
+            baseline_events += baseline.update(p_batch)
+        frames_done += len(t)
+    elapsed = time.perf_counter() - started
+    truth = closure_intervals(scenario.blinks)
+    ours = score_intervals(our_blinks, truth, tolerance_s=_MATCH_TOLERANCE_S)
+    pupil_style = score_intervals(merge_blink_events(baseline_events), truth, tolerance_s=_MATCH_TOLERANCE_S)
+    tolerance_s = 1.0 / EYE_FPS + 0.010
+    errors = np.abs(np.concatenate([ours.onset_errors_s, ours.offset_errors_s]))
+    accepted = [d for d in decisions if d.accepted]
+    result = {
+        "scenario": scenario.name, "duration_min": scenario.duration_s / 60.0, "eye_frames": frames_done,
+        "seconds_to_run": elapsed, "true_blinks": len(truth),
+        "blinks_ours": ours.summary(), "blinks_pupil_baseline": pupil_style.summary(),
+        "timing_tolerance_ms": tolerance_s * 1e3,
+        "ours_onset_offset_within_tolerance": float(np.mean(errors <= tolerance_s)) if errors.size else float("nan"),
+        "double_blinks_gated_detector": len(decisions),
+        "commands_gated": len(accepted), "commands_ungated": len(ungated_commands),
+        "refusals": dict(Counter(_reason_kind(d.reason) for d in decisions if not d.accepted).most_common(8)),
+    }
+    if scenario.commanded:
+        hit = [any(abs(d.double_blink.first.onset_s - pair[0].t_half_closed_s) < 0.1 for d in accepted)
+               for pair in scenario.commanded]
+        ungated_hit = [any(abs(d.double_blink.first.onset_s - pair[0].t_half_closed_s) < 0.1 for d in ungated_commands)
+                       for pair in scenario.commanded]
+        starts = np.array([pair[0].t_half_closed_s for pair in scenario.commanded])
+        false = [d for d in accepted if np.min(np.abs(starts - d.double_blink.first.onset_s)) >= 0.1]
+        result.update(commanded=len(scenario.commanded), command_recall_gated=float(np.mean(hit)),
+                      command_recall_ungated=float(np.mean(ungated_hit)), false_commands_gated=len(false))
+    else:
+        per_30 = 30.0 / (scenario.duration_s / 60.0)
+        result.update(false_commands_gated_per_30min=len(accepted) * per_30,
+                      false_commands_ungated_per_30min=len(ungated_commands) * per_30)
+    return result
+
+
+def _reason_kind(reason: str) -> str:
+    """Group refusal reasons by their wording, numbers dropped."""
+    return reason.split("(")[0].split(":")[0].strip().rstrip("0123456789. s")
+
+
+def _print(result: dict) -> None:
+    print(f"\n== {result['scenario']}: {result['duration_min']:.1f} min, {result['eye_frames']} eye frames "
+          f"({result['seconds_to_run']:.0f} s to run), {result['true_blinks']} true blinks")
+    print(f"  {'blinks':<22}{'precision':>10}{'recall':>8}{'F1':>7}{'onset |err| med/p95/max ms':>30}"
+          f"{'offset |err| med/p95/max ms':>30}")
+    for label, key in (("ours (shade)", "blinks_ours"), ("Pupil baseline", "blinks_pupil_baseline")):
+        s = result[key]
+        print(f"  {label:<22}{s['precision']:>10.3f}{s['recall']:>8.3f}{s['f1']:>7.3f}"
+              f"{s['onset_abs_error_ms_median']:>12.1f}/{s['onset_abs_error_ms_p95']:.1f}/{s['onset_abs_error_ms_max']:.1f}"
+              f"{s['offset_abs_error_ms_median']:>16.1f}/{s['offset_abs_error_ms_p95']:.1f}/"
+              f"{s['offset_abs_error_ms_max']:.1f}")
+    print(f"  ours: onset/offset within one eye frame + 10 ms ({result['timing_tolerance_ms']:.1f} ms): "
+          f"{result['ours_onset_offset_within_tolerance']:.1%}")
+    if "commanded" in result:
+        print(f"  commanded double blinks: {result['commanded']}; recall gated {result['command_recall_gated']:.3f}, "
+              f"ungated {result['command_recall_ungated']:.3f}; false commands gated {result['false_commands_gated']}")
+    else:
+        print(f"  false commands per 30 min: gated {result['false_commands_gated_per_30min']:.1f}, "
+              f"ungated {result['false_commands_ungated_per_30min']:.1f}")
+    print(f"  refusals by the gate: {result['refusals']}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(prog="bench_eye_events", description=__doc__.split("\n")[0])
+    parser.add_argument("--natural-minutes", type=float, default=30.0)
+    parser.add_argument("--long-fixation-minutes", type=float, default=10.0)
+    parser.add_argument("--commands", type=int, default=70)
+    parser.add_argument("--fixation-mean-s", type=float, default=0.4)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+    scenarios = [commanded_scenario(args.commands, rng),
+                 natural_scenario(args.natural_minutes * 60.0, rng, mean_fixation_s=args.fixation_mean_s)]
+    if args.long_fixation_minutes > 0:
+        scenarios.append(natural_scenario(args.long_fixation_minutes * 60.0, rng, mean_fixation_s=2.5,
+                                          name="natural-long-fixations"))
+    results = []
+    for k, scenario in enumerate(scenarios):
+        results.append(run_scenario(scenario, seed=args.seed + 1 + k))
+        _print(results[-1])
+    return {"eye_events": results}
+
+
+if __name__ == "__main__":
+    json.dump(main(sys.argv[1:]), sys.stdout, indent=2)
+    print()

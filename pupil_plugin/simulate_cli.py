@@ -48,7 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="eye camera frame size in pixels (default 192)")
     parser.add_argument("--world-fps", type=_positive, metavar="FPS",
                         help="world camera rate (default 30; natural-blinking 1)")
-    parser.add_argument("--no-depth", action="store_true", help="do not record the depth stream")
+    parser.add_argument("--no-depth", action="store_true",
+                        help="do not record the depth stream (natural-blinking never does)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -64,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         scenario = build_scenario(args.scenario, seed=args.seed, duration_s=args.duration, gaze_noise=noise,
                                   scene_path=args.scene, eye_resolution=args.eye_resolution,
-                                  world_fps=args.world_fps, record_depth=not args.no_depth)
+                                  world_fps=args.world_fps, record_depth=False if args.no_depth else None)
     except (ValueError, KeyError, OSError) as exc:
         print(f"gaze-robot simulate: cannot build scenario {args.scenario!r}: {exc}", file=sys.stderr)
         return 2

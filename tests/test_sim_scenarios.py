@@ -80,7 +80,7 @@ def test_natural_blinking_has_no_command_and_a_natural_rate():
     assert all(b.kind not in COMMANDED for b in s.blinks)
     rate = len(s.blinks) / (s.duration_s / 60.0)
     assert 13.0 <= rate <= 21.0
-    assert s.world_fps == 1.0
+    assert s.world_fps == 1.0 and not s.record_depth
     gaps = np.array([b.t_half_closed_s for b in s.blinks[1:]]) - np.array([b.t_half_open_s for b in s.blinks[:-1]])
     assert np.any(gaps < 0.5)  # close natural pairs, the double-blink look-alikes
 

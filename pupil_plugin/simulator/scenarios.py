@@ -20,7 +20,8 @@ The scenarios (thesis chapters in brackets):
     manipulation, then select marker #7 (goal (0, −0.6, 0.2), tool z down). Rendered at 1280×720.
 ``natural-blinking``
     30 minutes of looking around the workspace with natural blinks only — no command at all, so every double
-    blink a detector reports is a false positive. The world camera runs at 1 FPS (the eye data is the point).
+    blink a detector reports is a false positive. The world camera runs at 1 FPS without depth (the eye data is
+    the point).
 
 Natural blinks (15–20 per minute, with close pairs) run through every scenario, kept 0.8 s away from the
 commanded ones. Times are Pupil time; the recording starts at ``t_start_s``.
@@ -360,8 +361,8 @@ _BUILDERS = {
     "pick-and-place": _pick_and_place,
     "natural-blinking": _natural_blinking,
 }
-_DEFAULT_RATES = {
-    "natural-blinking": {"world_fps": 1.0},
+_DEFAULT_SENSORS = {
+    "natural-blinking": {"world_fps": 1.0, "record_depth": False},
 }
 
 
@@ -376,7 +377,7 @@ def default_gaze_noise(name: str) -> GazeNoise:
 def build_scenario(name: str, *, seed: int = 0, duration_s: float | None = None, gaze_noise: GazeNoise | None = None,
                    scene_path=None, blink_rate_per_min: float = 17.0, eye_fps: float | None = None,
                    eye_resolution: int = 192, world_fps: float | None = None, world_size=(1280, 720),
-                   record_depth: bool = True) -> Scenario:
+                   record_depth: bool | None = None) -> Scenario:
     """Build a named scenario.
 
     Parameters
@@ -395,8 +396,8 @@ def build_scenario(name: str, *, seed: int = 0, duration_s: float | None = None,
     blink_rate_per_min : float
         Natural blink rate.
     eye_fps, eye_resolution, world_fps, world_size, record_depth
-        Sensor settings (eye 120 Hz at 192×192 and world 30 FPS at 1280×720 by default; the natural-blinking
-        world camera runs at 1 FPS).
+        Sensor settings (eye 120 Hz at 192×192, world 30 FPS at 1280×720 with depth by default; the
+        natural-blinking world camera runs at 1 FPS without depth).
     """
     if name not in _BUILDERS:
         raise ValueError(f"unknown scenario {name!r}; choose one of {', '.join(SCENARIOS)}")
@@ -425,11 +426,12 @@ def build_scenario(name: str, *, seed: int = 0, duration_s: float | None = None,
     # A cue belongs to its command: a command cut off by the duration takes its beep with it.
     kept = {(c.t_cue_s, c.target_id) for c in commands}
     cues = tuple(c for c in timeline.cues if (c["timestamp"], c["target_id"]) in kept)
-    rates = {"world_fps": 30.0, "eye_fps": 120.0, **_DEFAULT_RATES.get(name, {})}
+    rates = {"world_fps": 30.0, "eye_fps": 120.0, "record_depth": True, **_DEFAULT_SENSORS.get(name, {})}
     return Scenario(
         name=name, seed=int(seed), t_start_s=_T_START_S, duration_s=duration, scene=scene, head=head,
         fixations=tuple(fixations), blinks=tuple(blinks), commands=commands, cues=cues, gaze_noise=noise,
         eye_fps=float(eye_fps or rates["eye_fps"]), eye_resolution=int(eye_resolution),
         world_fps=float(world_fps or rates["world_fps"]), world_size=tuple(int(v) for v in world_size),
-        record_depth=bool(record_depth), scene_path=str(scene_path), params=params,
+        record_depth=bool(rates["record_depth"] if record_depth is None else record_depth),
+        scene_path=str(scene_path), params=params,
     )

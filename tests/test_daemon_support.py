@@ -36,18 +36,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def write_config(path: Path, port: int, extra: str = "", *, backend: str = "sim") -> Path:
-    """A daemon config on ``port``; ``extra`` adds sections other than [robot], [zenoh] and [sim]."""
+def write_config(path: Path, port: int, extra: str = "", *, backend: str = "sim", zenoh: str | None = None) -> Path:
+    """A daemon config on ``port`` (or with the ``zenoh`` section text given); ``extra`` adds other sections."""
+    zenoh = zenoh if zenoh is not None else f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
     path.write_text(textwrap.dedent(f"""\
         [robot]
         robot_id = "{ROBOT_ID}"
         backend = "{backend}"
         state_rate_hz = 20.0
-        [zenoh]
-        listen = ["tcp/127.0.0.1:{port}"]
         [sim]
         time_scale = 4.0
-        """) + textwrap.dedent(extra))
+        """) + textwrap.dedent(extra) + "\n" + zenoh)
     return path
 
 
@@ -117,10 +116,11 @@ class DaemonProcess:
 class TrackerSession:
     """The test's Zenoh session: publishes goals and commands, reads state and refusals, queries the status."""
 
-    def __init__(self, port: int, tracker_id: str = "t1", *, token: bool = True):
+    def __init__(self, port: int, tracker_id: str = "t1", *, token: bool = True,
+                 transport: TransportConfig | None = None):
         self.keys = TrackerKeys(tracker_id, ROBOT_ID)
         self.tracker_id = tracker_id
-        cfg = TransportConfig.from_dict({"connect": [f"tcp/127.0.0.1:{port}"]}, role="tracker")
+        cfg = transport or TransportConfig.from_dict({"connect": [f"tcp/127.0.0.1:{port}"]}, role="tracker")
         self.session = _wait_for(lambda: _try_open(cfg), START_TIMEOUT_S, "a session to the daemon")
         try:
             robot = self.keys.robot

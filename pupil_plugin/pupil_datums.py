@@ -4,16 +4,20 @@ Pupil's rules (``docs/recording.md``, Pupil's ``launchables/world.py``): every c
 **list of dicts**, each with ``"topic"`` and ``"timestamp"`` (Pupil time) and only msgpack-native values; the
 world loop sends each on the IPC (Pupil Remote clients see them) and the Recorder writes ``<key>.pldata``.
 
-=================  ===================================  =====================================================
-events key         topic                                body
-=================  ===================================  =====================================================
-``robot_goal``     ``robot_goal``                       a ``GoalPose``'s wire body + ``sent`` / ``not_sent``
-``robot_command``  ``robot_command``                    an ``ArmCommand``'s wire body + ``sent`` / ``not_sent``
-``eye_status``     ``eye_status``                       an ``EyeStatus``'s wire body
-``headset_pose``   ``headset_pose``                     a ``HeadsetPose``'s wire body
-``eye_openness``   ``eye_openness.<eye id>``            ``OpennessSample.to_dict()`` (recorded copy)
-``robot_refusal``  ``robot_refusal``                    ``reason``, ``source`` (``pipeline``/``plugin``/``daemon``)
-=================  ===================================  =====================================================
+=========================== ================================ ================================================
+events key (``.pldata`` file) topic                            body
+=========================== ================================ ================================================
+``gazerobot_goal``          ``gazerobot.goal``               a ``GoalPose``'s wire body + ``sent``, ``not_sent``
+``gazerobot_command``       ``gazerobot.command``            an ``ArmCommand``'s wire body + ``sent``, ``not_sent``
+``gazerobot_eye_status``    ``gazerobot.eye_status``         an ``EyeStatus``'s wire body
+``gazerobot_headset_pose``  ``gazerobot.headset_pose``       a ``HeadsetPose``'s wire body
+``gazerobot_refusal``       ``gazerobot.refusal``            ``reason``, ``source`` (``pipeline`` or ``plugin``)
+``gazerobot_eye_openness``  ``gazerobot_eye_openness.<eye>`` ``OpennessSample.to_dict()`` (the recorded copy)
+=========================== ================================ ================================================
+
+File names and topics are those the replay writes (``pupil_plugin.replay``), so Player and the replay read both
+alike — except the recorded openness's topic, which must not be the eye plugin's IPC topic: Capture republishes
+every ``events`` datum on the IPC, and the world plugin would receive its own copies forever.
 
 The eye-process plugin publishes on ``gazerobot.eye_openness.<eye id>``: not ``pupil…`` (the gaze mappers would
 consume it) nor ``gaze…``, and not the recorded topic either, or the world plugin would receive its own copies.
@@ -43,6 +47,7 @@ __all__ = [
     "HEADSET_POSE_KEY",
     "REFUSAL_KEY",
     "EVENT_KEYS",
+    "TOPICS",
     "InvalidOpenness",
     "openness_ipc_topic",
     "openness_ipc_datum",
@@ -55,13 +60,15 @@ __all__ = [
 ]
 
 OPENNESS_IPC_PREFIX = "gazerobot.eye_openness."
-OPENNESS_KEY = "eye_openness"
-GOAL_KEY = "robot_goal"
-COMMAND_KEY = "robot_command"
-EYE_STATUS_KEY = "eye_status"
-HEADSET_POSE_KEY = "headset_pose"
-REFUSAL_KEY = "robot_refusal"
+OPENNESS_KEY = "gazerobot_eye_openness"
+GOAL_KEY = "gazerobot_goal"
+COMMAND_KEY = "gazerobot_command"
+EYE_STATUS_KEY = "gazerobot_eye_status"
+HEADSET_POSE_KEY = "gazerobot_headset_pose"
+REFUSAL_KEY = "gazerobot_refusal"
 EVENT_KEYS = (GOAL_KEY, COMMAND_KEY, EYE_STATUS_KEY, HEADSET_POSE_KEY, OPENNESS_KEY, REFUSAL_KEY)
+#: events key → topic of its datums
+TOPICS = {key: key.replace("gazerobot_", "gazerobot.", 1) for key in EVENT_KEYS if key != OPENNESS_KEY}
 _MESSAGE_KEYS = {GoalPose: GOAL_KEY, ArmCommand: COMMAND_KEY, EyeStatus: EYE_STATUS_KEY, HeadsetPose: HEADSET_POSE_KEY}
 _SERIALIZED_DICT_EXT = 13  # Pupil Player's Serialized_Dict nested inside a datum
 
@@ -108,11 +115,11 @@ def openness_event_datum(sample: OpennessSample) -> dict:
 
 
 def message_datum(message, t_pupil_s: float, **extra) -> dict:
-    """A message as an events datum: ``topic`` = its events key, ``timestamp`` = ``t_pupil_s``, its wire body,
-    then ``extra`` (msgpack-native values)."""
-    key = _MESSAGE_KEYS[type(message)]
+    """A message as an events datum: its stream's topic, ``timestamp`` = ``t_pupil_s``, its wire body, then
+    ``extra`` (msgpack-native values)."""
+    topic = TOPICS[_MESSAGE_KEYS[type(message)]]
     body = msgpack.unpackb(codec.encode(message), raw=False)["body"]
-    return {"topic": key, "timestamp": float(t_pupil_s), **body, **extra}
+    return {"topic": topic, "timestamp": float(t_pupil_s), **body, **extra}
 
 
 def message_from_datum(datum: Mapping, message_type: type):
@@ -127,7 +134,8 @@ def message_from_datum(datum: Mapping, message_type: type):
 
 
 def refusal_datum(reason: str, t_pupil_s: float, *, source: str) -> dict:
-    return {"topic": REFUSAL_KEY, "timestamp": float(t_pupil_s), "reason": str(reason)[:1000], "source": source}
+    return {"topic": TOPICS[REFUSAL_KEY], "timestamp": float(t_pupil_s), "reason": str(reason)[:1000],
+            "source": source}
 
 
 def _ext_hook(code: int, data: bytes):

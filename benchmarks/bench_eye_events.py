@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from collections import Counter
@@ -160,8 +161,8 @@ def run_scenario(scenario: Scenario, *, seed: int, resolution: int = 192, noise:
 
 
 def _reason_kind(reason: str) -> str:
-    """Group refusal reasons by their wording, numbers dropped."""
-    return reason.split("(")[0].split(":")[0].strip().rstrip("0123456789. s")
+    """Group refusal reasons by their wording: numbers become ``#``, the parenthesised detail is dropped."""
+    return re.sub(r"\d+(\.\d+)?", "#", reason.split(" (")[0])
 
 
 def _print(result: dict) -> None:

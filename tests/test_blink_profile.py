@@ -155,3 +155,15 @@ def test_fit_with_too_few_double_cues_keeps_the_base_wait():
     fit = fit_blink_profile(samples, singles)
     assert fit and "kept from the base profile" in fit.reason
     assert fit.profile.blink.maximum_double_blink_wait_s == 0.5
+
+
+def test_the_documented_profile_is_the_default_profile():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "eye_events.md").read_text(encoding="utf-8")
+    block = text.split("```json", 1)[1].split("```", 1)[0]
+    documented = json.loads(block)
+    assert set(documented) == set(profile_to_dict(BlinkProfile()))
+    for section in ("openness", "blink", "fixation", "gate"):
+        assert documented[section] == profile_to_dict(BlinkProfile())[section], section
+    assert profile_from_dict(documented).user == "alice"

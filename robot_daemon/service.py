@@ -162,7 +162,6 @@ class Controller:
         if self.ready:
             try:
                 self._arm.stop()
-                self._mode, self._detail = ArmMode.STOPPED, reason
             except ArmError as e:
                 log.error("stopping the arm at shutdown failed: %s: %s", type(e).__name__, e)
         try:
@@ -176,14 +175,6 @@ class Controller:
     @property
     def ready(self) -> bool:
         return self._mode not in (ArmMode.DISCONNECTED, ArmMode.FAULT)
-
-    @property
-    def mode(self) -> ArmMode:
-        return self._mode
-
-    @property
-    def trackers_alive(self) -> frozenset[str]:
-        return frozenset(self._alive)
 
     def status(self) -> dict:
         """A JSON-able summary for the status queryable and logs."""
@@ -423,12 +414,11 @@ class ZenohLink:
                 keys.state, **publisher_options(CHANNEL_BY_NAME["state"])))
             self._refusal = self._declare(session.declare_publisher(
                 keys.refusal, **publisher_options(CHANNEL_BY_NAME["refusal"])))
-            self._token = self._declare(session.liveliness().declare_token(keys.alive))
+            self._declare(session.liveliness().declare_token(keys.alive))
         except BaseException:
             self.close()
             raise
         self._encoding = zenoh.Encoding(ENCODING)
-        self._json = zenoh.Encoding.APPLICATION_JSON
 
     def _declare(self, entity):
         self._entities.append(entity)
@@ -453,13 +443,15 @@ class ZenohLink:
     def publish_state(self, state: ArmState) -> None:
         self._state.put(encode(state))
 
-    def answer_queries(self, state: ArmState, status: dict) -> int:
-        """Reply to waiting status queries with the state (payload) and the status (JSON attachment)."""
+    def answer_queries(self, state: ArmState, status: Callable[[], dict]) -> int:
+        """Reply to waiting status queries with the state (payload) and ``status()`` (JSON attachment)."""
         answered = 0
-        payload, attachment = encode(state), json.dumps(status).encode()
+        reply = None
         while answered < _MAX_QUERIES_PER_CYCLE and (query := self._queries.try_recv()) is not None:
+            if reply is None:  # built only when someone asks: the loop runs 100 times a second
+                reply = encode(state), json.dumps(status()).encode()
             try:
-                query.reply(self._keys.status, payload, encoding=self._encoding, attachment=attachment)
+                query.reply(self._keys.status, reply[0], encoding=self._encoding, attachment=reply[1])
             finally:
                 query.drop()  # while the Query lives the caller's get() waits for its full timeout
             answered += 1
@@ -542,7 +534,7 @@ class Service:
             if state_due:
                 next_state_s = now_s + state_period_s
             link.publish(output, state_due=state_due)
-            link.answer_queries(output.state, controller.status())
+            link.answer_queries(output.state, controller.status)
             if output.ready and not ready_sent:
                 if not announced:
                     log.info("ready: arm %s and Zenoh are up", output.state.backend)

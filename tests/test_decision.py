@@ -45,7 +45,8 @@ def test_gaze_intersection_goal_and_sequence_numbers():
     second = decide(decider, stable=stable_at((0.35, 0.0, 0.3), normal=(0, -1, 0)))
     assert np.allclose(first.position_m, (0.0, -0.6, 0.15))
     assert np.allclose(matrix_from_quat(second.orientation_wxyz)[:, 2], (0, 1, 0), atol=1e-9)
-    assert (first.sequence, second.sequence) == (1, 2)
+    # Sequence numbers are Unix milliseconds, strictly increasing even within one millisecond.
+    assert first.sequence == 1_700_000_000_000 and second.sequence == first.sequence + 1
 
 
 @pytest.mark.parametrize("overrides, reason", [
@@ -59,7 +60,7 @@ def test_refusals_name_the_missing_input(overrides, reason):
     decider = GoalDecider(DecisionParams(mode="gaze_intersection"))
     refusal = decide(decider, **overrides)
     assert not refusal and reason in refusal.reason
-    assert decide(decider).sequence == 1  # refusals consume no sequence number
+    assert decide(decider).sequence == 1_700_000_000_000  # refusals consume no sequence number
 
 
 def test_gaze_outside_every_box_is_refused(workspace):

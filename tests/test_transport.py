@@ -114,7 +114,8 @@ def wait_matched(publisher) -> bool:
     matched = threading.Event()
     listener = publisher.declare_matching_listener(lambda status: status.matching and matched.set())
     try:
-        return publisher.matching_status or matched.wait(WAIT_S)
+        # MatchingStatus objects are always truthy; their .matching says whether a subscriber exists.
+        return publisher.matching_status.matching or matched.wait(WAIT_S)
     finally:
         listener.undeclare()
 

@@ -52,13 +52,18 @@ class Refusal:
 
 
 class GoalDecider:
-    """Turns accepted commands into numbered ``GoalPose`` messages."""
+    """Turns accepted commands into numbered ``GoalPose`` messages.
 
-    def __init__(self, params: DecisionParams = DecisionParams(), *, tracker_id: str = "tracker",
-                 first_sequence: int = 1):
+    Sequence numbers are the goal's Unix time in milliseconds (kept strictly increasing): the daemon refuses
+    any goal not numbered above the last one it saw from this tracker, so numbering from 1 would lock a
+    restarted tracker out until the daemon restarts too. Time-based numbers survive restarts and stay
+    deterministic for a recording (replay and plugin number its goals alike).
+    """
+
+    def __init__(self, params: DecisionParams = DecisionParams(), *, tracker_id: str = "tracker"):
         self.params = params
         self.tracker_id = tracker_id
-        self._next_sequence = first_sequence
+        self._last_sequence = 0
 
     def decide(
         self,
@@ -110,8 +115,9 @@ class GoalDecider:
             margin = 1.0 - np.max(np.abs(selection.target.to_box(stable.point_m)) / (selection.target.size_m / 2))
             quality = float(np.clip(margin, 0.0, 1.0)) * self._quality(stable.spread_m, 0.0)
 
+        sequence = max(self._last_sequence + 1, int(t_unix_ns) // 1_000_000)
         goal = GoalPose(
-            sequence=self._next_sequence,
+            sequence=sequence,
             t_unix_ns=int(t_unix_ns),
             position_m=tuple(T_world_goal[:3, 3]),
             orientation_wxyz=tuple(quat_from_matrix(T_world_goal[:3, :3])),
@@ -121,7 +127,7 @@ class GoalDecider:
             ttl_ms=p.ttl_ms,
             tracker_id=self.tracker_id,
         )
-        self._next_sequence += 1
+        self._last_sequence = sequence
         return goal
 
     def _quality(self, spread_m: float, angle_rad: float) -> float:

@@ -11,7 +11,7 @@ import argparse
 import dataclasses
 import sys
 
-SCENARIO_NAMES = ("gaze-intersection", "marker-selection", "pick-and-place", "natural-blinking")
+SCENARIO_NAMES = ("gaze-intersection", "marker-selection", "pick-and-place", "natural-blinking", "blink-calibration")
 
 
 def _positive(value: str) -> float:

@@ -74,6 +74,18 @@ def test_pick_and_place_selects_the_box_then_marker_7():
     assert "box" in s.scene.group_poses
 
 
+def test_blink_calibration_is_the_thesis_4_3_experiment():
+    s = build_scenario("blink-calibration", seed=0)
+    assert [c["action"] for c in s.cues] == ["blink"] * 10 + ["double_blink"] * 10
+    np.testing.assert_allclose(np.diff([c["timestamp"] for c in s.cues]), 5.0)  # a beep every 5 s
+    for command in s.commands:
+        assert command.expected_goal is None and command.to_dict()["expected_goal"] is None
+        # calibrate-blinks looks for the answer within 3.5 s of the cue
+        assert command.t_cue_s < command.blinks[0].t_start_s and command.blinks[-1].t_end_s < command.t_cue_s + 3.5
+    kinds = [b.kind for b in s.blinks if b.kind in COMMANDED]
+    assert kinds.count(BlinkKind.COMMANDED_SINGLE) == 10 and kinds.count(BlinkKind.COMMANDED_DOUBLE) == 20
+
+
 def test_natural_blinking_has_no_command_and_a_natural_rate():
     s = build_scenario("natural-blinking", seed=1, duration_s=600.0)
     assert s.commands == () and s.cues == ()
@@ -97,13 +109,15 @@ def test_blinks_fixations_and_commands_are_consistent(name):
     assert all(a.t_end_s <= b.t_start_s for a, b in zip(s.blinks, s.blinks[1:]))
     assert s.fixations[0].t_start_s >= s.t_start_s and s.fixations[-1].t_end_s <= s.t_end_s + 1e-9
     commanded = [b for b in s.blinks if b.kind in COMMANDED]
-    assert len(commanded) == 2 * len(s.commands)
+    assert len(commanded) == sum(len(c.blinks) for c in s.commands)
     for command in s.commands:
         fixation = s.fixations[command.fixation_index]
         assert fixation.t_start_s < command.blinks[0].t_start_s and command.blinks[-1].t_end_s <= fixation.t_end_s
         assert fixation.target_id == command.target_id
-        gap = command.blinks[1].t_half_closed_s - command.blinks[0].t_half_open_s
-        assert 0.15 - 1e-9 <= gap <= 0.40 + 1e-9
+        assert len(command.blinks) == {"double_blink": 2, "blink": 1}[command.action]
+        if command.action == "double_blink":
+            gap = command.blinks[1].t_half_closed_s - command.blinks[0].t_half_open_s
+            assert 0.15 - 1e-9 <= gap <= 0.40 + 1e-9
     for natural in (b for b in s.blinks if b.kind not in COMMANDED):
         assert all(natural.t_end_s <= c.t_start_s - 0.8 + 1e-9 or natural.t_start_s >= c.t_end_s + 0.8 - 1e-9
                    for c in commanded)

@@ -18,6 +18,10 @@ The scenarios (thesis chapters in brackets):
 ``pick-and-place`` (§6.2)
     About 60 s: look around, select the box (its group goal where the box stands), watch the joystick
     manipulation, then select marker #7 (goal (0, −0.6, 0.2), tool z down). Rendered at 1280×720.
+``blink-calibration`` (§4.3)
+    The thesis's blink-detector tuning experiment: a beep every 5 s, the user changes focus to another table marker
+    and blinks once (10 cues), then twice (10 cues), 0.6–2 s after the beep. The cues carry ``action`` "blink" /
+    "double_blink", which ``gaze-robot calibrate-blinks`` reads; no goal is expected.
 ``natural-blinking``
     30 minutes of looking around the workspace with natural blinks only — no command at all, so every double
     blink a detector reports is a false positive. The world camera runs at 1 FPS without depth (the eye data is
@@ -39,6 +43,7 @@ from pupil_plugin.simulator.blinks import (
     Blink,
     check_blinks,
     commanded_double_blink,
+    commanded_single_blink,
     merge_schedules,
     natural_blinks,
 )
@@ -62,9 +67,10 @@ __all__ = [
     "default_gaze_noise",
 ]
 
-SCENARIOS = ("gaze-intersection", "marker-selection", "pick-and-place", "natural-blinking")
+SCENARIOS = ("gaze-intersection", "marker-selection", "pick-and-place", "natural-blinking", "blink-calibration")
 CUE_SUBJECT = "gazerobot.cue"
 DOUBLE_BLINK = "double_blink"
+SINGLE_BLINK = "blink"
 _T_START_S = 100.0  # Pupil time of the first sample: Pupil's epoch is arbitrary
 _LEAD_IN_S = 2.0
 _REACTION_S = 0.25  # cue → saccade onset
@@ -80,12 +86,13 @@ class Command:
     t_cue_s : float
         When the cue (beep) told the user to look at the target.
     action : str
-        ``"double_blink"``.
+        ``"double_blink"`` or ``"blink"`` (the cue actions ``calibrate-blinks`` reads).
     target_id : str
         ``"marker:7"``, ``"group:box"``, or a scene location's name for gaze intersection.
     blinks : tuple of Blink
         The commanded blinks (their closures are the ground truth of the command's timing).
-    expected_goal : ExpectedGoal
+    expected_goal : ExpectedGoal or None
+        None for a blink that only calibrates (``blink-calibration``).
     fixation_index : int
         The fixation during which the command is given.
     """
@@ -94,7 +101,7 @@ class Command:
     action: str
     target_id: str
     blinks: tuple[Blink, ...]
-    expected_goal: ExpectedGoal
+    expected_goal: ExpectedGoal | None
     fixation_index: int
 
     @property
@@ -110,7 +117,7 @@ class Command:
             "t_command_s": self.t_command_s,
             "blink_group": self.blinks[0].group,
             "blinks": [b.to_dict() for b in self.blinks],
-            "expected_goal": self.expected_goal.to_dict(),
+            "expected_goal": None if self.expected_goal is None else self.expected_goal.to_dict(),
             "fixation_index": self.fixation_index,
         }
 
@@ -222,18 +229,19 @@ class _Timeline:
                 return hits.point_world_m[0], (f"marker:{marker}" if marker >= 0 else f"surface:{hits.surface[0]}")
         raise ValueError(f"{self.name}: the head looks at nothing in the scene at t = {t_s:.2f} s")
 
-    def command(self, t_cue_s: float, fixation_index: int, target_id: str, goal: ExpectedGoal,
-                blink_after_s=(2.2, 2.8)) -> None:
-        """A double blink during fixation ``fixation_index``, ``blink_after_s`` after the cue."""
+    def command(self, t_cue_s: float, fixation_index: int, target_id: str, goal: ExpectedGoal | None,
+                blink_after_s=(2.2, 2.8), action: str = DOUBLE_BLINK) -> None:
+        """A double (or single) blink during fixation ``fixation_index``, ``blink_after_s`` after the cue."""
         group = len(self.commands)
         t_blink = t_cue_s + self.rng.uniform(*blink_after_s)
-        blinks = commanded_double_blink(t_blink, rng=self.rng, group=group)
+        make = commanded_double_blink if action == DOUBLE_BLINK else commanded_single_blink
+        blinks = make(t_blink, rng=self.rng, group=group)
         fixation = self.fixations[fixation_index]
         if blinks[-1].t_end_s > fixation.t_end_s:
             raise ValueError(f"{self.name}: the double blink at {t_blink:.2f} s outlasts its fixation")
         self.commanded_blinks.extend(blinks)
-        self.commands.append(Command(t_cue_s, DOUBLE_BLINK, target_id, tuple(blinks), goal, fixation_index))
-        self.cue(t_cue_s, DOUBLE_BLINK, target_id)
+        self.commands.append(Command(t_cue_s, action, target_id, tuple(blinks), goal, fixation_index))
+        self.cue(t_cue_s, action, target_id)
 
     def cue(self, t_s: float, action: str, target_id: str) -> None:
         self.cues.append({"subject": CUE_SUBJECT, "action": action, "target_id": target_id, "timestamp": float(t_s),
@@ -355,11 +363,31 @@ def _natural_blinking(scene_path, rng, *, duration_s: float = 1800.0):
     return scene, head, timeline, duration_s, {}
 
 
+def _blink_calibration(scene_path, rng, *, per_kind: int = 10):
+    scene = _scene_with(scene_path, set())
+    targets = list(scene.workspace.target_ids)
+    eye = default_head_pose()[:3, 3]
+    period = 5.0  # thesis §4.3: "change focus and blink once when a 5 second period sound signal occurs"
+    actions = [SINGLE_BLINK] * per_kind + [DOUBLE_BLINK] * per_kind
+    markers = [targets[k % len(targets)] for k in rng.permutation(len(actions))]
+    cues = [_T_START_S + _LEAD_IN_S + k * period for k in range(len(actions))]
+    head = _head_for(eye, [(t, _toward(_marker_center(scene, m))) for t, m in zip(cues, markers)], rng)
+    timeline = _Timeline("blink-calibration", scene, head, _T_START_S, rng)
+    timeline.look_around(_LEAD_IN_S + _REACTION_S)
+    for t_cue, action, marker_id in zip(cues, actions, markers):
+        timeline.t = t_cue + _REACTION_S
+        index = timeline.fixate(period, _marker_center(scene, marker_id), f"marker:{marker_id}")
+        timeline.command(t_cue, index, f"marker:{marker_id}", None, blink_after_s=(0.6, 2.0), action=action)
+    duration = timeline.t - _T_START_S
+    return scene, head, timeline, duration, {"per_kind": per_kind, "cue_period_s": period}
+
+
 _BUILDERS = {
     "gaze-intersection": _gaze_intersection,
     "marker-selection": _marker_selection,
     "pick-and-place": _pick_and_place,
     "natural-blinking": _natural_blinking,
+    "blink-calibration": _blink_calibration,
 }
 _DEFAULT_SENSORS = {
     "natural-blinking": {"world_fps": 1.0, "record_depth": False},

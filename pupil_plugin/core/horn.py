@@ -117,10 +117,10 @@ def horn_absolute_orientation(points_a, points_b, *, weights=None) -> RigidFit |
     centroid_b = w @ b / w_sum
     a0 = a - centroid_a
     b0 = b - centroid_b
-    sqrt_w = np.sqrt(w)[:, None]
     for name, centred in (("points_a", a0), ("points_b", b0)):
-        singular = np.linalg.svd(centred * sqrt_w, compute_uv=False)
-        if singular[0] <= 0 or singular[1] <= _COLLINEAR_RATIO * singular[0]:
+        # Eigenvalues of the weighted scatter are the squared singular values of the weighted points.
+        spread = np.linalg.eigvalsh((centred * w[:, None]).T @ centred)
+        if spread[2] <= 0 or spread[1] <= _COLLINEAR_RATIO**2 * spread[2]:
             return NoRigidFit(f"{name} are collinear or coincident: the rotation about their line is undetermined")
 
     S = (b0 * w[:, None]).T @ a0

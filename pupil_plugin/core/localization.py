@@ -298,12 +298,14 @@ class HeadsetLocalizer:
         self._zero_distortion = np.zeros(5)
         self._raw: list[_Pose] = []  # the last two raw poses, oldest first
         self._smoothed: _Pose | None = None
+        self._noise: _Noise | None = None  # the fused refinement's current estimate of image and depth noise
 
     def reset(self) -> None:
         """Forget the past: the next frame is searched in full and nothing is smoothed."""
         self.detector.reset()
         self._raw = []
         self._smoothed = None
+        self._noise = None
 
     # --- the frame -----------------------------------------------------------------------------------
 
@@ -323,9 +325,10 @@ class HeadsetLocalizer:
         if problem:
             return NoEstimate(problem, t_pupil_s=_as_time(t_pupil_s))
         t = float(t_pupil_s)
-        detections = self.detector.detect(bgr, *self._expected_markers(t))
+        predicted = self._predicted_pose(t)
+        detections = self.detector.detect(bgr, *self._expected_markers(predicted))
         try:
-            estimate = self._estimate(detections, depth_m, t)
+            estimate = self._estimate(detections, depth_m, t, predicted)
         except (cv2.error, np.linalg.LinAlgError) as exc:
             estimate = NoEstimate(f"solver failed: {exc}", t_pupil_s=t, detections=detections)
         if not estimate:
@@ -358,7 +361,8 @@ class HeadsetLocalizer:
                     "depth must be aligned to the colour image")
         return ""
 
-    def _estimate(self, detections: MarkerDetections, depth_m, t: float) -> LocalizationResult | NoEstimate:
+    def _estimate(self, detections: MarkerDetections, depth_m, t: float,
+                  predicted: np.ndarray | None) -> LocalizationResult | NoEstimate:
         rejected: list[tuple[int, str]] = []
         index = np.array([-1 if (k := self.marker_map.index_of(i)) is None else k for i in detections.ids],
                          dtype=np.int64)
@@ -391,11 +395,12 @@ class HeadsetLocalizer:
             all_depth = marker_corners_3d(depth_m, detections.corners_px[measured], self.intrinsics, sizes[measured],
                                           correction=self.params.correction, params=self.params.depth,
                                           undistorted_px=detections.undistorted_px[measured],
-                                          expected_normals_camera=self._expected_normals(index[measured], t))
+                                          expected_normals_camera=self._expected_normals(index[measured], predicted))
             corners_camera[measured] = all_depth.corners_camera_m
             depth3d = _rows_of(all_depth, np.searchsorted(measured, rows))
         solve = _Solve(self, world, pixels, marker_ids, depth3d, t)
         estimate = solve.run()
+        self._noise = solve.noise
         if not estimate:
             if depth3d is not None:
                 explained = {marker_id for marker_id, _ in solve.rejected}
@@ -435,16 +440,18 @@ class HeadsetLocalizer:
         dt_previous = latest.t_pupil_s - previous.t_pupil_s
         if not 0 < dt_previous <= self.params.max_prediction_age_s:
             return last
-        step = invert_transform(previous.T_world_camera) @ latest.T_world_camera  # camera motion, latest frame
+        # The camera's motion over the last frame, in its own frame, scaled to this frame's interval.
+        R_previous, R_latest = previous.T_world_camera[:3, :3], latest.T_world_camera[:3, :3]
         fraction = (t - latest.t_pupil_s) / dt_previous
-        motion = np.eye(4)
-        motion[:3, :3] = matrix_from_rotvec(rotvec_from_matrix(step[:3, :3]) * fraction)
-        motion[:3, 3] = step[:3, 3] * fraction
-        return latest.T_world_camera @ motion
+        rotvec = cv2.Rodrigues(R_previous.T @ R_latest)[0] * fraction
+        shift = R_previous.T @ (latest.T_world_camera[:3, 3] - previous.T_world_camera[:3, 3]) * fraction
+        predicted = latest.T_world_camera.copy()
+        predicted[:3, :3] = R_latest @ cv2.Rodrigues(rotvec)[0]
+        predicted[:3, 3] += R_latest @ shift
+        return predicted
 
-    def _expected_markers(self, t: float) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Map markers the predicted pose puts in view: ids (M,) and distorted corner pixels (M, 4, 2)."""
-        T_world_camera = self._predicted_pose(t)
+    def _expected_markers(self, T_world_camera: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Map markers a (predicted) pose puts in view: ids (M,) and distorted corner pixels (M, 4, 2)."""
         if T_world_camera is None:
             return None, None
         corners = _to_camera(T_world_camera, self.marker_map.corners_world_m)
@@ -460,10 +467,9 @@ class HeadsetLocalizer:
         on_image = np.all((pixels >= 0) & (pixels <= size - 1), axis=(1, 2))
         return self.marker_map.ids[keep][on_image], pixels[on_image]
 
-    def _expected_normals(self, index: np.ndarray, t: float) -> np.ndarray | None:
-        """Camera-frame normals (N, 3) of map markers (``index`` into the map, -1 = not in it: NaN) at the
-        predicted pose, or None without a recent pose."""
-        T_world_camera = self._predicted_pose(t)
+    def _expected_normals(self, index: np.ndarray, T_world_camera: np.ndarray | None) -> np.ndarray | None:
+        """Camera-frame normals (N, 3) of map markers (``index`` into the map, -1 = not in it: NaN) at a
+        (predicted) pose, or None without one."""
         if T_world_camera is None:
             return None
         normals = np.full((len(index), 3), np.nan)
@@ -533,6 +539,7 @@ class _Solve:
         self.pixels = pixels  # (M, 4, 2) undistorted
         self.ids = ids
         self.depth3d = depth3d
+        self.noise: _Noise | None = localizer._noise
         self.rejected: list[tuple[int, str]] = []
 
     def reject(self, k: int, reason: str) -> None:
@@ -573,8 +580,10 @@ class _Solve:
             candidates = np.flatnonzero(active)
             worst = candidates[np.argmax(marker_rms[candidates])]
             gate = max(p.marker_gate_m, own_gate[worst])
-            if marker_rms[worst] < 0.5 * gate:
-                break  # leaving it out cannot double its residual: nobody is an outlier
+            # Leaving one of M markers out grows its residual by about 1 / (1 - 1/M) (its leverage), at most 2×
+            # for the few markers that still allow the test: below that, nobody is an outlier.
+            if marker_rms[worst] < gate * max(0.5, 1.0 - 1.5 / active.sum()):
+                break
             without = active.copy()
             without[worst] = False
             loo = fit(without)
@@ -669,16 +678,23 @@ class _Solve:
             self.reject(k, f"{self.depth3d.reasons[k]}; reprojects {errors[k]:.1f} px off the depth markers' pose")
         z_observed = self.depth3d.corners_camera_m[..., 2]
         sigma_z = np.maximum(np.nan_to_num(self.depth3d.corner_depth_sigma_m, nan=1.0), p.depth_sigma_floor_m)
+        # The balance of image and depth noise changes slowly: start from the last frame's, refine it once.
+        carried = self.noise is not None
+        noise = replace(self.noise or _Noise(p.pixel_sigma_px, 1.0), depth_sigma_m=sigma_z)
         try:
-            T = _refine(T_camera_world, self.world, self.pixels, z_observed, image_markers, depth_markers,
-                        self.K, p.pixel_sigma_px, sigma_z)
+            refined = _refine(T_camera_world, self.world, self.pixels, z_observed, image_markers, depth_markers,
+                              self.K, noise, rounds=1 if carried else 3)
         except np.linalg.LinAlgError:
-            T = None
-        if T is None:
+            refined = None
+        if refined is None:
             return horn
+        T, noise = refined
         estimate = self._gate(invert_transform(T), "fused", image_markers,
                               residual_rms_m=self._depth_rms(T, depth_markers))
-        return estimate if estimate else horn
+        if not estimate:
+            return horn
+        self.noise = replace(noise, depth_sigma_m=None)
+        return estimate
 
     def _depth_rms(self, T_camera_world: np.ndarray, markers: np.ndarray) -> float:
         camera = _to_camera_from(T_camera_world, self.world[markers])
@@ -704,37 +720,46 @@ class _Solve:
         return _Estimate(T_world_camera, method, used, residual_rms_m, reprojection)
 
 
-def _refine(T_camera_world, world, pixels, z_observed, image_markers, depth_markers, K, pixel_sigma, depth_sigma,
-            *, rounds: int = 2, iterations: int = 3):
+def _refine(T_camera_world, world, pixels, z_observed, image_markers, depth_markers, K, noise: "_Noise", *,
+            rounds: int, iterations: int = 2):
     """Weighted Gauss–Newton on ``T_camera_world``: reprojection residuals / σ_px plus depth residuals / σ_z.
 
     The update perturbs camera-frame points, ``X ← X + δθ × X + δt``, with the analytic Jacobian of the pinhole
-    projection. The assumed noise only starts the weighting: after each round the two groups' σ are rescaled by
-    their normalised residuals (variance component estimation), so whichever of image and depth is the more
-    precise in this frame carries the more weight. Returns None if degenerate or not finite.
+    projection. ``noise`` gives σ_px and the factor on each corner's depth σ; after each round both are rescaled
+    by their group's normalised residuals (variance component estimation), so whichever of image and depth is the
+    more precise in these frames carries the more weight. Returns the pose and the updated noise, or None.
     """
     X_world = world[image_markers].reshape(-1, 3)
     uv = pixels[image_markers].reshape(-1, 2)
     depth_rows = np.repeat(depth_markers[image_markers], 4)
     z_obs = z_observed[image_markers].reshape(-1)[depth_rows]
-    sigma_z = depth_sigma[image_markers].reshape(-1)[depth_rows]
-    sigma_px = float(pixel_sigma)
+    sigma_fit = noise.depth_sigma_m[image_markers].reshape(-1)[depth_rows]
+    sigma_px, depth_factor = noise.pixel_sigma_px, noise.depth_factor
+    n_px, n_z = 2 * len(uv), int(depth_rows.sum())
+    # Degrees of freedom shared out in proportion: each group loses its share of the 6 pose parameters.
+    dof = max(n_px + n_z - 6, 1) / (n_px + n_z)
     T = T_camera_world
     for _ in range(rounds):
-        T = _gauss_newton(T, X_world, uv, depth_rows, z_obs, K, sigma_px, sigma_z, iterations)
+        T = _gauss_newton(T, X_world, uv, depth_rows, z_obs, K, sigma_px, sigma_fit * depth_factor, iterations)
         if T is None:
             return None
         camera = X_world @ T[:3, :3].T + T[:3, 3]
         projected = camera[:, :2] / camera[:, 2:3] * (K[0, 0], K[1, 1]) + K[:2, 2]
-        # Degrees of freedom shared out in proportion: each group loses its share of the 6 pose parameters.
-        n_px, n_z = 2 * len(uv), int(depth_rows.sum())
-        dof = max(n_px + n_z - 6, 1) / (n_px + n_z)
         v_px = np.sum(((projected - uv) / sigma_px) ** 2) / (n_px * dof)
-        sigma_px *= float(np.sqrt(max(v_px, 1e-4)))
+        sigma_px *= float(np.sqrt(np.clip(v_px, 1e-4, 1e4)))
         if n_z:
-            v_z = np.sum(((camera[depth_rows, 2] - z_obs) / sigma_z) ** 2) / (n_z * dof)
-            sigma_z = sigma_z * float(np.sqrt(max(v_z, 1e-4)))
-    return T
+            v_z = np.sum(((camera[depth_rows, 2] - z_obs) / (sigma_fit * depth_factor)) ** 2) / (n_z * dof)
+            depth_factor *= float(np.sqrt(np.clip(v_z, 1e-4, 1e4)))
+    return T, replace(noise, pixel_sigma_px=sigma_px, depth_factor=depth_factor)
+
+
+@dataclass(frozen=True)
+class _Noise:
+    """Noise the fused refinement weighs with: σ of a corner pixel, and a factor on each corner's depth σ."""
+
+    pixel_sigma_px: float
+    depth_factor: float
+    depth_sigma_m: np.ndarray | None = None  # (M, 4) this frame's plane-fit σ
 
 
 def _gauss_newton(T_camera_world, X_world, uv, depth_rows, z_obs, K, sigma_px, sigma_z, iterations):

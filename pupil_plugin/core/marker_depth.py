@@ -30,7 +30,7 @@ from pupil_plugin.core.markers import quad_lattice
 __all__ = ["MarkerDepthParams", "MarkerCorners3D", "marker_corners_3d", "check_depth_image"]
 
 _TUKEY_C = 4.685
-_IRLS_ITERATIONS = 4
+_IRLS_ITERATIONS = 3
 
 
 @dataclass(frozen=True)

@@ -139,7 +139,7 @@ def to_gray(image) -> np.ndarray:
     raise ValueError(f"image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {image.shape}")
 
 
-def refine_corners(image: np.ndarray, corners_px, *, search_px: float = 2.5, samples_per_side: int = 10,
+def refine_corners(image: np.ndarray, corners_px, *, search_px: float = 2.5, samples_per_side: int = 6,
                    min_contrast: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel corners as intersections of the marker's four outer edges.
 
@@ -209,9 +209,6 @@ def refine_corners(image: np.ndarray, corners_px, *, search_px: float = 2.5, sam
     return np.where(good[:, None, None], refined_corners, corners), good
 
 
-_GRAY_WEIGHTS = np.array([0.114, 0.587, 0.299])  # B, G, R as cv2.COLOR_BGR2GRAY
-
-
 def sample_gray(image: np.ndarray, xy, *, border: int = cv2.BORDER_CONSTANT) -> np.ndarray:
     """Grey levels (…) float64 at sub-pixel points ``xy`` (…, 2), bilinear; BGR(A) converted at the samples only.
 
@@ -221,10 +218,10 @@ def sample_gray(image: np.ndarray, xy, *, border: int = cv2.BORDER_CONSTANT) -> 
     xy = np.asarray(xy)
     flat = xy.reshape(-1, 2).astype(np.float32)
     values = cv2.remap(image, flat[:, 0].reshape(1, -1), flat[:, 1].reshape(1, -1), cv2.INTER_LINEAR,
-                       borderMode=border, borderValue=0).astype(np.float64)
-    if values.ndim == 3:  # (1, P, C)
-        values = values[..., :3] @ _GRAY_WEIGHTS
-    return values.reshape(xy.shape[:-1])
+                       borderMode=border, borderValue=0)
+    if values.ndim == 3:  # (1, P, C): the samples as a one-row image
+        values = to_gray(values)
+    return values.astype(np.float64).reshape(xy.shape[:-1])
 
 
 def _signed_area(quads: np.ndarray) -> np.ndarray:
@@ -235,18 +232,19 @@ def _signed_area(quads: np.ndarray) -> np.ndarray:
 def _fit_lines(points: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Total-least-squares lines ``(a, b, c)``, ``a x + b y = c`` with ``a² + b² = 1``, through the ok points of each
     side, refitted once without points more than 0.5 px off; (N, 4, 3) and whether each side had 3 points."""
+    x, y = points[..., 0], points[..., 1]
     weights = ok.astype(np.float64)
     for _ in range(2):
-        count = weights.sum(axis=-1)
-        mean = np.einsum("nks,nksd->nkd", weights, points) / count.clip(1)[..., None]
-        centred = (points - mean[..., None, :]) * weights[..., None]
-        scatter = np.einsum("nksi,nksj->nkij", centred, points - mean[..., None, :])
-        _, vectors = np.linalg.eigh(scatter)
-        normal = vectors[..., :, 0]  # smallest eigenvalue: across the line
-        c = np.einsum("nkd,nkd->nk", normal, mean)
-        distance = np.abs(np.einsum("nksd,nkd->nks", points, normal) - c[..., None])
+        count = weights.sum(axis=-1).clip(1e-12)
+        mx, my = (weights * x).sum(axis=-1) / count, (weights * y).sum(axis=-1) / count
+        dx, dy = x - mx[..., None], y - my[..., None]
+        sxx, syy, sxy = (weights * dx * dx).sum(-1), (weights * dy * dy).sum(-1), (weights * dx * dy).sum(-1)
+        # The line runs along the scatter's major axis; its normal is the minor one.
+        angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+        a, b = -np.sin(angle), np.cos(angle)
+        distance = np.abs(a[..., None] * dx + b[..., None] * dy)
         weights = (ok & (distance <= 0.5)).astype(np.float64)
-    return np.concatenate([normal, c[..., None]], axis=-1), weights.sum(axis=-1) >= 3
+    return np.stack([a, b, a * mx + b * my], axis=-1), weights.sum(axis=-1) >= 3
 
 
 def _intersect(line_a: np.ndarray, line_b: np.ndarray) -> np.ndarray:
@@ -492,6 +490,9 @@ class TrackingParams:
     discovery_grid : (rows, cols)
         The frame is split into this many tiles; one is scanned per call, so every part of the frame is searched
         once every ``rows * cols`` frames for markers nothing predicted. (0, 0) turns discovery off.
+    discovery_scale : float
+        Tiles are scanned at this scale (≤ 1) and what they find is refined at full resolution: a marker new to
+        the view needs to be found once, not measured.
     memory_frames : int
         A marker not found is still looked for where it was last seen during this many frames.
     min_found_fraction : float
@@ -504,7 +505,8 @@ class TrackingParams:
     track_search_px: float = 5.0
     padding_px: float = 8.0
     padding_fraction: float = 0.5
-    discovery_grid: tuple[int, int] = (8, 4)
+    discovery_grid: tuple[int, int] = (6, 3)
+    discovery_scale: float = 0.5
     memory_frames: int = 15
     min_found_fraction: float = 0.3
     refine_corners: bool = True
@@ -518,6 +520,8 @@ class TrackingParams:
         if len(grid) != 2 or not all(isinstance(n, int) and n >= 0 for n in grid) or (0 in grid and grid != (0, 0)):
             raise ValueError(f"discovery_grid must be two positive integers or (0, 0), got {self.discovery_grid!r}")
         object.__setattr__(self, "discovery_grid", grid)
+        if not 0.2 <= self.discovery_scale <= 1.0:
+            raise ValueError(f"discovery_scale must be in [0.2, 1], got {self.discovery_scale}")
         if not isinstance(self.memory_frames, int) or self.memory_frames < 0:
             raise ValueError(f"memory_frames must be a non-negative integer, got {self.memory_frames!r}")
         if not 0.0 <= self.min_found_fraction <= 1.0:
@@ -565,6 +569,14 @@ class TrackingMarkerDetector:
         # so they neither find smaller markers than a full scan would nor chase tiny candidates.
         self._min_perimeter_px = self.detector.getDetectorParameters().minMarkerPerimeterRate * max(intrinsics.size)
         self._region_detector = make_aruco_detector(dictionary, detector_parameters)
+        self._discovery_detector = make_aruco_detector(dictionary, detector_parameters)
+        # Discovery looks for new markers, not for every marker on every pass: one threshold window, the middle
+        # of the full scan's range at the tiles' scale.
+        full = self.detector.getDetectorParameters()
+        parameters = self._discovery_detector.getDetectorParameters()
+        middle = 0.5 * (full.adaptiveThreshWinSizeMin + full.adaptiveThreshWinSizeMax) * params.discovery_scale
+        parameters.adaptiveThreshWinSizeMin = parameters.adaptiveThreshWinSizeMax = max(3, int(round(middle)) | 1)
+        self._discovery_detector.setDetectorParameters(parameters)
         self._state = _TrackState()
 
     def reset(self) -> None:
@@ -657,12 +669,30 @@ class TrackingMarkerDetector:
         # Tiles reach into their neighbours below and to the right by more than the largest marker seen, so every
         # marker lies whole inside one of them.
         overlap = int(np.ceil(max(32.0, 1.5 * float(np.ptp(corners, axis=1).max(initial=0.0)))))
-        box = np.array([[col * width // cols, row * height // rows,
-                         min(width, (col + 1) * width // cols + overlap),
-                         min(height, (row + 1) * height // rows + overlap)]])
-        found_ids, found_corners = self._detect(image, box)
+        x0, y0 = col * width // cols, row * height // rows
+        x1, y1 = min(width, (col + 1) * width // cols + overlap), min(height, (row + 1) * height // rows + overlap)
+        scale = self.params.discovery_scale
+        crop = to_gray(image[y0:y1, x0:x1])
+        crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else crop.copy()
+        # Markers already found are painted over: the detector would only find them again.
+        for quad in corners:
+            centre = quad.mean(axis=0)
+            grown = np.rint((centre + 1.3 * (quad - centre) - (x0, y0) + 0.5) * scale - 0.5).astype(np.int32)
+            if np.all(grown.max(axis=0) >= 0) and np.all(grown.min(axis=0) < crop.shape[::-1]):
+                cv2.fillConvexPoly(crop, grown, 255)
+        parameters = self._discovery_detector.getDetectorParameters()
+        parameters.minMarkerPerimeterRate = self._min_perimeter_px * scale / max(crop.shape)
+        self._discovery_detector.setDetectorParameters(parameters)
+        found_corners, found_ids, _ = self._discovery_detector.detectMarkers(crop)
+        found_ids, found_corners = _unpack(found_corners, found_ids)
+        if len(found_ids) == 0:
+            return ids, corners
+        found_corners = (found_corners + 0.5) / scale - 0.5 + (x0, y0)
         new = ~_near_any(found_corners, corners)
-        return np.concatenate([ids, found_ids[new]]), np.concatenate([corners, found_corners[new]])
+        found_ids, found_corners = found_ids[new], found_corners[new]
+        if self.params.refine_corners and len(found_ids):
+            found_corners, _ = refine_corners(image, found_corners, search_px=max(2.5, 1.0 / scale))
+        return np.concatenate([ids, found_ids]), np.concatenate([corners, found_corners])
 
     def _remember(self, detections: MarkerDetections) -> MarkerDetections:
         state = self._state

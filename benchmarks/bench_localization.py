@@ -1,0 +1,181 @@
+"""Headset localisation: speed against a plain full-frame ArUco detection, and accuracy on simulator scenes.
+
+Run ``python -m benchmarks.bench_localization`` (speed and accuracy, a few minutes) or with ``--speed`` /
+``--accuracy`` for one part; ``--frames N`` sets the sequence length (default 120 for speed, 100 for accuracy).
+
+Speed (``measure_speed``): a simulated head sways in front of the thesis table at 2 m (and, second scene, turns
+between targets); for every frame, in the same loop, the baseline is one ``ArucoDetector.detectMarkers`` call on the
+whole colour image (OpenCV's default parameters, the workspace dictionary) and ours is the whole localisation step,
+``HeadsetLocalizer.update(bgr, depth, t)``: detection, depth planes, the pose. Printed: median and p95 of both, the
+ratio of medians, and the recall: the share of the markers the full-frame call found that ours found too.
+
+Accuracy (``measure_localization_accuracy``): the same scene with the thesis depth noise (Table 1 bias and spread,
+corrected by Eq. 4.1), ground-truth ``T_world_camera`` from the renderer; translation and rotation error of Horn,
+PnP and the fused estimate with all map markers and with the thesis' four (#3, #5, #8, #10), under three
+conditions: as rendered; a blurred, noisier image; and a colour calibration 0.5 % off in focal length.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import cv2
+import numpy as np
+
+from benchmarks.timing import Timing
+from pupil_plugin.core.camera import CameraIntrinsics
+from pupil_plugin.core.localization import HeadsetLocalizer, LocalizerParams, MarkerMap
+from pupil_plugin.core.markers import make_aruco_detector
+from pupil_plugin.core.workspace import default_workspace_path, load_workspace
+from pupil_plugin.simulator.head_motion import LookAroundHead, SwayingHead, default_head_pose
+from pupil_plugin.simulator.render_world import WorldRenderer
+from pupil_plugin.simulator.scene import default_scene_path, load_scene
+from pupil_plugin.simulator.world_camera import d435
+from shared.geometry import rotation_angle_between
+
+THESIS_FOUR = (3, 5, 8, 10)
+METHODS = ("horn", "fused", "pnp")
+
+
+def _frames(resolution, n, *, head="sway", blur_sigma_px=0.0, image_noise_std=2.0, seed=0):
+    camera = d435(resolution)
+    renderer = WorldRenderer(load_scene(default_scene_path()), camera.color, depth=camera.depth,
+                             blur_sigma_px=blur_sigma_px, image_noise_std=image_noise_std,
+                             rng=np.random.default_rng(seed))
+    rest = default_head_pose(2.0)
+    if head == "sway":
+        motion = SwayingHead(rest, rng=np.random.default_rng(seed))
+    else:  # turns between the table's corners and centre, 0.8 s each
+        eye = rest[:3, 3]
+        targets = [(-0.6, -0.1, 0.0), (0.6, -0.1, 0.0), (0.6, -0.6, 0.0), (-0.6, -0.6, 0.0), (0.0, -0.3, 0.0)]
+        motion = LookAroundHead(eye, tuple((1.0 * i, t) for i, t in enumerate(targets)))
+    times = np.arange(n) / 30.0
+    return camera.color, times, [renderer.render(motion.T_world_camera(t)) for t in times]
+
+
+def _timing(name: str, seconds) -> Timing:
+    ms = np.asarray(seconds) * 1e3
+    return Timing(name, float(np.median(ms)), float(np.percentile(ms, 95)), len(ms))
+
+
+def measure_speed(resolution=(1920, 1080), n: int = 120, *, head: str = "sway",
+                  params: LocalizerParams = LocalizerParams()) -> dict:
+    """Median / p95 of the localisation step and of a full-frame ``detectMarkers``, interleaved frame by frame."""
+    workspace = load_workspace(default_workspace_path())
+    intrinsics, times, frames = _frames(resolution, n, head=head)
+    baseline = make_aruco_detector(workspace.dictionary)
+    localizer = HeadsetLocalizer(workspace, intrinsics, params)
+    base_s, ours_s = [], []
+    found_base = found_both = poses = full_frames = 0
+    for t, frame in zip(times, frames):
+        t0 = time.perf_counter()
+        _, ids, _ = baseline.detectMarkers(frame.bgr)
+        base_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        result = localizer.update(frame.bgr, frame.depth_m, float(t))
+        ours_s.append(time.perf_counter() - t0)
+        base_ids = set() if ids is None else set(ids.reshape(-1).tolist())
+        found_base += len(base_ids)
+        found_both += len(base_ids & set(result.detections.ids.tolist()))
+        poses += bool(result)
+        full_frames += result.detections.full_frame
+    ours, base = _timing("localisation step (ours)", ours_s), _timing("full-frame detectMarkers", base_s)
+    return {
+        "resolution": f"{resolution[0]}x{resolution[1]}", "head": head, "frames": n,
+        "ours": ours.as_dict(), "baseline": base.as_dict(), "ratio_median": ours.median_ms / base.median_ms,
+        "recall_vs_full_frame": found_both / max(found_base, 1), "markers_full_frame": found_base,
+        "poses": poses, "full_frame_scans": full_frames, "cv2_threads": cv2.getNumThreads(),
+    }
+
+
+def _errors(localizer, times, frames):
+    translation, rotation, methods, used = [], [], {}, []
+    for t, frame in zip(times, frames):
+        result = localizer.update(frame.bgr, frame.depth_m, float(t))
+        if not result:
+            continue
+        T, truth = result.T_world_camera, frame.T_world_camera
+        translation.append(np.linalg.norm(T[:3, 3] - truth[:3, 3]) * 1000)
+        rotation.append(np.degrees(rotation_angle_between(T[:3, :3], truth[:3, :3])))
+        methods[result.method] = methods.get(result.method, 0) + 1
+        used.append(len(result.markers_used))
+    if not translation:
+        return {"poses": 0}
+    return {
+        "poses": len(translation),
+        "translation_mm": {"median": float(np.median(translation)), "p95": float(np.percentile(translation, 95))},
+        "rotation_deg": {"median": float(np.median(rotation)), "p95": float(np.percentile(rotation, 95))},
+        "markers_used": float(np.mean(used)),
+        "methods": methods,
+    }
+
+
+def _subset(marker_map: MarkerMap, ids) -> MarkerMap:
+    keep = np.isin(marker_map.ids, ids)
+    return MarkerMap(marker_map.ids[keep], marker_map.corners_world_m[keep], marker_map.dictionary)
+
+
+def measure_localization_accuracy(n: int = 100, resolution=(1920, 1080)) -> dict:
+    """Pose errors of Horn, fused and PnP against the simulator's ground truth; prints the table."""
+    workspace = load_workspace(default_workspace_path())
+    full = MarkerMap.from_workspace(workspace)
+    maps = {"all map markers": full, "#3 #5 #8 #10": _subset(full, THESIS_FOUR)}
+    rendered = {
+        "as rendered": _frames(resolution, n, seed=1),
+        "blurred 1 px, noise 6": _frames(resolution, n, blur_sigma_px=1.0, image_noise_std=6.0, seed=2),
+    }
+    conditions = {name: (frames, None) for name, frames in rendered.items()}
+    conditions["focal length 0.5 % off"] = (rendered["as rendered"], 1.005)
+    results = {}
+    print(f"{'condition':<24}{'markers':<16}{'method':<7}{'poses':>6}{'t median':>10}{'t p95':>8}"
+          f"{'R median':>10}{'R p95':>8}{'used':>6}")
+    for condition, ((intrinsics, times, frames), focal_factor) in conditions.items():
+        if focal_factor is not None:
+            K = intrinsics.K.copy()
+            K[0, 0] *= focal_factor
+            K[1, 1] *= focal_factor
+            intrinsics = CameraIntrinsics(intrinsics.width, intrinsics.height, K, intrinsics.D)
+        for map_name, marker_map in maps.items():
+            for method in METHODS:
+                row = _errors(HeadsetLocalizer(marker_map, intrinsics, LocalizerParams(method=method)), times, frames)
+                results[f"{condition} | {map_name} | {method}"] = row
+                if row["poses"]:
+                    print(f"{condition:<24}{map_name:<16}{method:<7}{row['poses']:>6}"
+                          f"{row['translation_mm']['median']:>8.2f}mm{row['translation_mm']['p95']:>6.1f}mm"
+                          f"{row['rotation_deg']['median']:>9.3f}°{row['rotation_deg']['p95']:>7.3f}°"
+                          f"{row['markers_used']:>6.1f}")
+                else:
+                    print(f"{condition:<24}{map_name:<16}{method:<7}{0:>6}")
+    return results
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--speed", action="store_true", help="only the speed part")
+    parser.add_argument("--accuracy", action="store_true", help="only the accuracy part")
+    parser.add_argument("--frames", type=int, default=None, help="frames per sequence")
+    parser.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads for both (default: OpenCV's)")
+    args = parser.parse_args(argv)
+    if args.threads is not None:
+        cv2.setNumThreads(args.threads)
+    results = {"opencv": cv2.__version__}
+    if not args.accuracy:
+        speed = []
+        for resolution, head in (((1280, 720), "sway"), ((1920, 1080), "sway"), ((1920, 1080), "look-around")):
+            row = measure_speed(resolution, args.frames or 120, head=head)
+            speed.append(row)
+            print(f"{row['resolution']} {head}: ours median {row['ours']['median_ms']:.2f} ms p95 "
+                  f"{row['ours']['p95_ms']:.2f} ms | full-frame detectMarkers median {row['baseline']['median_ms']:.2f}"
+                  f" ms p95 {row['baseline']['p95_ms']:.2f} ms | ratio {row['ratio_median']:.3f} | recall "
+                  f"{row['recall_vs_full_frame']:.4f} of {row['markers_full_frame']} | poses {row['poses']}/"
+                  f"{row['frames']} | full-frame scans {row['full_frame_scans']} | cv2 threads {row['cv2_threads']}")
+        results["speed"] = speed
+    if not args.speed:
+        results["accuracy"] = measure_localization_accuracy(args.frames or 100)
+    return json.loads(json.dumps(results))
+
+
+if __name__ == "__main__":
+    main()

@@ -16,11 +16,18 @@ Scenarios (until the simulator's recorded scenarios exist, built here from the s
   keep looking 0.8–1.2 s, natural blinking in between.
 
     python -m benchmarks.bench_eye_events [--natural-minutes 30] [--commands 70] [--seed 0]
+
+With ``--recording DIR`` (repeatable) it reads simulated recordings instead (``gaze-robot simulate``): the eye video
+through ``PupilRecording``, the recorded ``pupil`` and ``gaze`` datums, and the ground truth in
+``ground_truth.msgpack``; ``--profile FILE`` uses a fitted blink profile (``gaze-robot calibrate-blinks``).
+
+    python -m benchmarks.bench_eye_events --recording REC [--recording REC2] [--profile PROFILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -31,11 +38,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from pupil_plugin.core.blink_detector import Blink, score_intervals
-from pupil_plugin.core.blink_profile import BlinkProfile
+from pupil_plugin.core.blink_profile import BlinkProfile, load_blink_profile
 from pupil_plugin.core.command_gate import GateParams
 from pupil_plugin.core.eye_events import (EyeEventDetector, gaze_sample_from_pupil, openness_from_eye_frames,
                                           pupil_sample_from_pupil)
-from pupil_plugin.core.eye_openness import EyeOpenness
+from pupil_plugin.core.eye_openness import EyeOpenness, OpennessParams
 from pupil_plugin.core.pupil_blink_baseline import PupilBlinkBaseline, merge_blink_events
 from pupil_plugin.simulator.blinks import (Blink as SimBlink, closure_at, closure_intervals, commanded_double_blink,
                                            merge_schedules, natural_blinks)
@@ -95,16 +102,75 @@ def _batches(items, t0: float, t1: float):
     return [items[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
 
 
+def score_streams(name: str, duration_s: float, openness, gaze, pupil, truth_blinks, commanded_onsets, *,
+                  profile: BlinkProfile = BlinkProfile(), eye_frames: int = 0, seconds_to_run: float = 0.0) -> dict:
+    """Run ours (gated and ungated) and Pupil's detector on the streams, one batch per world frame; score them.
+
+    Parameters
+    ----------
+    openness, gaze, pupil : time-sorted OpennessSample / GazeSample / PupilSample lists
+    truth_blinks : (N, 2) closure intervals (half-closed, half-open) of every true blink
+    commanded_onsets : half-closed times of the first blink of each commanded double blink (empty: no command)
+    """
+    t0 = min(x[0].t_pupil_s for x in (openness, gaze, pupil) if x)
+    t1 = max(x[-1].t_pupil_s for x in (openness, gaze, pupil) if x) + 1.0
+    gated = EyeEventDetector(profile)
+    ungated = EyeEventDetector(dataclasses.replace(profile, gate=GateParams(enabled=False)))
+    baseline = PupilBlinkBaseline()
+    our_blinks, baseline_events, decisions, ungated_commands = [], [], [], []
+    for o_batch, g_batch, p_batch in zip(_batches(openness, t0, t1), _batches(gaze, t0, t1), _batches(pupil, t0, t1)):
+        out = gated.update(o_batch, g_batch)
+        our_blinks += [(e.onset_s, e.offset_s) for e in out.blink_events if isinstance(e, Blink)]
+        decisions += out.decisions
+        ungated_commands += ungated.update(o_batch, g_batch).commands
+        baseline_events += baseline.update(p_batch)
+    ours = score_intervals(our_blinks, truth_blinks, tolerance_s=_MATCH_TOLERANCE_S)
+    pupil_style = score_intervals(merge_blink_events(baseline_events), truth_blinks, tolerance_s=_MATCH_TOLERANCE_S)
+    tolerance_s = 1.0 / EYE_FPS + 0.010
+    errors = np.abs(np.concatenate([ours.onset_errors_s, ours.offset_errors_s]))
+    accepted = [d for d in decisions if d.accepted]
+    result = {
+        "scenario": name, "duration_min": duration_s / 60.0, "eye_frames": eye_frames,
+        "seconds_to_run": seconds_to_run, "true_blinks": len(truth_blinks),
+        "blinks_ours": ours.summary(), "blinks_pupil_baseline": pupil_style.summary(),
+        "timing_tolerance_ms": tolerance_s * 1e3,
+        "ours_onset_offset_within_tolerance": float(np.mean(errors <= tolerance_s)) if errors.size else float("nan"),
+        "double_blinks_gated_detector": len(decisions),
+        "commands_gated": len(accepted), "commands_ungated": len(ungated_commands),
+        "refusals": dict(Counter(_reason_kind(d.reason) for d in decisions if not d.accepted).most_common(8)),
+    }
+    if len(commanded_onsets):
+        starts = np.asarray(commanded_onsets, dtype=np.float64)
+
+        def hits(commands) -> list[bool]:
+            return [any(abs(d.double_blink.first.onset_s - t) < 0.1 for d in commands) for t in starts]
+
+        false = [d for d in accepted if np.min(np.abs(starts - d.double_blink.first.onset_s)) >= 0.1]
+        result.update(commanded=len(starts), command_recall_gated=float(np.mean(hits(accepted))),
+                      command_recall_ungated=float(np.mean(hits(ungated_commands))), false_commands_gated=len(false),
+                      missed=[_miss_reason(t, decisions) for t, hit in zip(starts, hits(accepted)) if not hit])
+    else:
+        per_30 = 30.0 / (duration_s / 60.0)
+        result.update(false_commands_gated_per_30min=len(accepted) * per_30,
+                      false_commands_ungated_per_30min=len(ungated_commands) * per_30)
+    return result
+
+
+def _miss_reason(t_first_onset: float, decisions) -> str:
+    for d in decisions:
+        if abs(d.double_blink.first.onset_s - t_first_onset) < 0.1:
+            return f"{t_first_onset:.2f} s: {d.reason}"
+    return f"{t_first_onset:.2f} s: no double blink detected"
+
+
 def run_scenario(scenario: Scenario, *, seed: int, resolution: int = 192, noise: GazeNoise = GazeNoise()) -> dict:
+    """Simulate the scenario's eye side chunk by chunk (every eye frame rendered) and score it."""
     rng = np.random.default_rng(seed)
     camera = EyeCamera(0, resolution=resolution, seed=seed)
     world = d435().color
     head = StaticHead(default_head_pose(2.0))
-    gated = EyeEventDetector()
-    ungated = EyeEventDetector(BlinkProfile(gate=GateParams(enabled=False)))
-    baseline = PupilBlinkBaseline()
-    meter = EyeOpenness(gated.profile.openness, eye_id=0)  # one meter across chunks: the stream is continuous
-    our_blinks, baseline_events, decisions, ungated_commands = [], [], [], []
+    meter = EyeOpenness(OpennessParams(), eye_id=0)  # one meter across chunks: the stream is continuous
+    openness, gaze, pupil = [], [], []
     frames_done, started = 0, time.perf_counter()
     for c0 in np.arange(0.0, scenario.duration_s, _CHUNK_S):
         c1 = min(c0 + _CHUNK_S, scenario.duration_s)
@@ -116,48 +182,41 @@ def run_scenario(scenario: Scenario, *, seed: int, resolution: int = 192, noise:
         datums_2d, datums_3d = pupil_datums(camera, observed, t)
         frames = ((t[i], camera.render(observed.projection, closure, i, noise_index=frames_done + i))
                   for i in range(len(t)))
-        openness = [s for s in openness_from_eye_frames(frames, datums_2d, eye_id=0, meter=meter) if s]
-        gaze = [g for g in map(gaze_sample_from_pupil, gaze_datums(camera, datums_3d, world)) if g]
-        pupil = [p for p in map(pupil_sample_from_pupil, datums_2d) if p]
-        for o_batch, g_batch, p_batch in zip(_batches(openness, c0, c1), _batches(gaze, c0, c1),
-                                             _batches(pupil, c0, c1)):
-            out = gated.update(o_batch, g_batch)
-            our_blinks += [(e.onset_s, e.offset_s) for e in out.blink_events if isinstance(e, Blink)]
-            decisions += out.decisions
-            ungated_commands += ungated.update(o_batch, g_batch).commands
-            baseline_events += baseline.update(p_batch)
+        openness += [s for s in openness_from_eye_frames(frames, datums_2d, eye_id=0, meter=meter) if s]
+        gaze += [g for g in map(gaze_sample_from_pupil, gaze_datums(camera, datums_3d, world)) if g]
+        pupil += [p for p in map(pupil_sample_from_pupil, datums_2d) if p]
         frames_done += len(t)
-    elapsed = time.perf_counter() - started
-    truth = closure_intervals(scenario.blinks)
-    ours = score_intervals(our_blinks, truth, tolerance_s=_MATCH_TOLERANCE_S)
-    pupil_style = score_intervals(merge_blink_events(baseline_events), truth, tolerance_s=_MATCH_TOLERANCE_S)
-    tolerance_s = 1.0 / EYE_FPS + 0.010
-    errors = np.abs(np.concatenate([ours.onset_errors_s, ours.offset_errors_s]))
-    accepted = [d for d in decisions if d.accepted]
-    result = {
-        "scenario": scenario.name, "duration_min": scenario.duration_s / 60.0, "eye_frames": frames_done,
-        "seconds_to_run": elapsed, "true_blinks": len(truth),
-        "blinks_ours": ours.summary(), "blinks_pupil_baseline": pupil_style.summary(),
-        "timing_tolerance_ms": tolerance_s * 1e3,
-        "ours_onset_offset_within_tolerance": float(np.mean(errors <= tolerance_s)) if errors.size else float("nan"),
-        "double_blinks_gated_detector": len(decisions),
-        "commands_gated": len(accepted), "commands_ungated": len(ungated_commands),
-        "refusals": dict(Counter(_reason_kind(d.reason) for d in decisions if not d.accepted).most_common(8)),
-    }
-    if scenario.commanded:
-        hit = [any(abs(d.double_blink.first.onset_s - pair[0].t_half_closed_s) < 0.1 for d in accepted)
-               for pair in scenario.commanded]
-        ungated_hit = [any(abs(d.double_blink.first.onset_s - pair[0].t_half_closed_s) < 0.1 for d in ungated_commands)
-                       for pair in scenario.commanded]
-        starts = np.array([pair[0].t_half_closed_s for pair in scenario.commanded])
-        false = [d for d in accepted if np.min(np.abs(starts - d.double_blink.first.onset_s)) >= 0.1]
-        result.update(commanded=len(scenario.commanded), command_recall_gated=float(np.mean(hit)),
-                      command_recall_ungated=float(np.mean(ungated_hit)), false_commands_gated=len(false))
-    else:
-        per_30 = 30.0 / (scenario.duration_s / 60.0)
-        result.update(false_commands_gated_per_30min=len(accepted) * per_30,
-                      false_commands_ungated_per_30min=len(ungated_commands) * per_30)
-    return result
+    onsets = [pair[0].t_half_closed_s for pair in scenario.commanded]
+    return score_streams(scenario.name, scenario.duration_s, openness, gaze, pupil, closure_intervals(scenario.blinks),
+                         onsets, eye_frames=frames_done, seconds_to_run=time.perf_counter() - started)
+
+
+def evaluate_recording(rec_dir, *, profile: BlinkProfile = BlinkProfile(), quiet: bool = True) -> dict:
+    """Score a simulated recording (eye video + recorded datums) against its ``ground_truth.msgpack``."""
+    from tqdm import tqdm
+
+    from pupil_plugin.recording import PupilRecording
+    from pupil_plugin.simulator.ground_truth import read_ground_truth
+
+    started = time.perf_counter()
+    recording = PupilRecording(rec_dir)
+    truth = read_ground_truth(recording.path)
+    eye_id = int(truth["eye"]["eye_id"])
+    reader = recording.pldata("pupil")
+    prefix = f"pupil.{eye_id}."
+    datums_2d = [reader[i] for i, topic in enumerate(reader.topics) if topic.startswith(prefix) and "2d" in topic]
+    pupil = [p for p in map(pupil_sample_from_pupil, datums_2d) if p]
+    gaze_reader = recording.pldata("gaze")
+    gaze = sorted((g for g in map(gaze_sample_from_pupil, gaze_reader) if g), key=lambda g: g.t_pupil_s)
+    video = recording.video(f"eye{eye_id}")
+    frames = ((t, image) for _, t, image in tqdm(video.frames(), total=len(video), disable=quiet, unit="frame"))
+    openness = [s for s in openness_from_eye_frames(frames, datums_2d, eye_id=eye_id, params=profile.openness) if s]
+    blinks = np.array([(b["t_half_closed_s"], b["t_half_open_s"]) for b in truth["blinks"]]).reshape(-1, 2)
+    onsets = [c["blinks"][0]["t_half_closed_s"] for c in truth["commands"] if c["action"] == "double_blink"]
+    scenario = truth["scenario"]
+    return score_streams(f"{scenario['name']} (recording {recording.path.name})", float(scenario["duration_s"]),
+                         openness, gaze, pupil, blinks, onsets, profile=profile, eye_frames=len(video),
+                         seconds_to_run=time.perf_counter() - started)
 
 
 def _reason_kind(reason: str) -> str:
@@ -181,6 +240,8 @@ def _print(result: dict) -> None:
     if "commanded" in result:
         print(f"  commanded double blinks: {result['commanded']}; recall gated {result['command_recall_gated']:.3f}, "
               f"ungated {result['command_recall_ungated']:.3f}; false commands gated {result['false_commands_gated']}")
+        for miss in result["missed"]:
+            print(f"    missed {miss}")
     else:
         print(f"  false commands per 30 min: gated {result['false_commands_gated_per_30min']:.1f}, "
               f"ungated {result['false_commands_ungated_per_30min']:.1f}")
@@ -194,7 +255,17 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--commands", type=int, default=70)
     parser.add_argument("--fixation-mean-s", type=float, default=0.4)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--recording", action="append", default=[], metavar="DIR",
+                        help="score this simulated recording instead (repeatable)")
+    parser.add_argument("--profile", metavar="FILE", help="blink profile for --recording (default: thesis defaults)")
     args = parser.parse_args(argv)
+    if args.recording:
+        profile = load_blink_profile(args.profile) if args.profile else BlinkProfile()
+        results = []
+        for rec_dir in args.recording:
+            results.append(evaluate_recording(rec_dir, profile=profile))
+            _print(results[-1])
+        return {"eye_events": results}
     rng = np.random.default_rng(args.seed)
     scenarios = [commanded_scenario(args.commands, rng),
                  natural_scenario(args.natural_minutes * 60.0, rng, mean_fixation_s=args.fixation_mean_s)]

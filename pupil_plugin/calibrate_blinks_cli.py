@@ -2,8 +2,9 @@
 
 The recording (Pupil Capture, or ``gaze-robot simulate``) must hold the eye video(s) with their timestamps, the 2D
 pupil data (``pupil.pldata``) and the cues: annotations (``annotation.pldata``, labels ``blink`` /
-``double_blink`` by default) or recorded notifications (``notify.pldata``, subject ``gazerobot.blink_cue`` with
-``kind``), e.g. a beep every 5 s as in the thesis, the user blinking once or twice after each. The eye openness is
+``double_blink`` by default) or recorded notifications (``notify.pldata``, subject ``gazerobot.cue`` with
+``action`` — as the simulator records them — or ``kind``), e.g. a beep every 5 s as in the thesis, the user
+blinking once or twice within 3.5 s after each. The eye openness is
 recomputed from the eye video (the eye plugin's live values are not recorded by Capture), the shade threshold and
 timing windows are fitted (``pupil_plugin.core.blink_profile.fit_blink_profile``) and written as a profile file
 the plugin loads.
@@ -31,8 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the cues are (auto: annotations if there are any, else notifications)")
     parser.add_argument("--single-label", default="blink", help="annotation label of a single-blink cue")
     parser.add_argument("--double-label", default="double_blink", help="annotation label of a double-blink cue")
-    parser.add_argument("--cue-subject", default="gazerobot.blink_cue",
-                        help="notification subject of a cue (its 'kind' is blink or double_blink)")
+    parser.add_argument("--cue-subject", default="gazerobot.cue",
+                        help="notification subject of a cue (its 'action' or 'kind' is blink or double_blink)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

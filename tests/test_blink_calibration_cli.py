@@ -42,7 +42,7 @@ def _write_recording(path, *, cue_as: str, n_cues: int = 8, period: float = 3.0,
                 rec.append("annotation", {"topic": f"annotation.{kind}", "label": kind, "timestamp": 100.0 + t,
                                           "duration": 0.0})
             else:
-                rec.notify({"subject": "gazerobot.blink_cue", "kind": kind, "timestamp": 100.0 + t, "record": True})
+                rec.notify({"subject": "gazerobot.cue", "action": kind, "timestamp": 100.0 + t, "record": True})
     return path
 
 

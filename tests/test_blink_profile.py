@@ -70,10 +70,12 @@ def test_cues_from_annotations_and_notifications():
     cues = cues_from_annotations(annotations, labels={"blink": "blink", "double": "double_blink"})
     assert cues == [Cue(2.0, "blink"), Cue(7.0, "double_blink")]
     assert cues_from_annotations(annotations) == [Cue(2.0, "blink")]
-    notes = [{"subject": "gazerobot.blink_cue", "kind": "double_blink", "timestamp": 4.0},
-             {"subject": "gazerobot.blink_cue", "kind": "wink", "timestamp": 5.0},
+    notes = [{"subject": "gazerobot.cue", "action": "double_blink", "target_id": "marker:7", "timestamp": 4.0},
+             {"subject": "gazerobot.cue", "kind": "blink", "timestamp": 4.5},
+             {"subject": "gazerobot.cue", "action": "wink", "timestamp": 5.0},
              {"subject": "recording.started", "timestamp": 0.0}]
-    assert cues_from_notifications(notes) == [Cue(4.0, "double_blink")]
+    assert cues_from_notifications(notes) == [Cue(4.0, "double_blink"), Cue(4.5, "blink")]
+    assert cues_from_notifications(notes, subject="other") == []
     with pytest.raises(ValueError, match="kind"):
         Cue(1.0, "wink")
 

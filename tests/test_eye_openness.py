@@ -181,6 +181,13 @@ def test_sample_round_trips_through_msgpack():
         assert OpennessSample.from_dict(wire) == s
 
 
+def test_sample_dicts_from_before_openness_raw_and_radius_still_read():
+    _, samples = _run_blinks([], duration=0.05)
+    old = {k: v for k, v in samples[0].to_dict().items() if k not in ("openness_raw", "radius_px")}
+    s = OpennessSample.from_dict(old)
+    assert s.openness_raw == s.openness and s.radius_px == 10
+
+
 @pytest.mark.parametrize("change", [{"t_pupil_s": math.nan}, {"eye_id": 3}, {"eye_id": True}, {"is_closed": 1},
                                     {"centre_px": [1.0]}, {"openness": 1.5}, {"shade": "x"}, {"radius_px": 0},
                                     {"openness_raw": -0.1}])

@@ -169,13 +169,14 @@ def cues_from_annotations(annotations: Iterable[Mapping], *, labels: Mapping[str
     return sorted(cues, key=lambda c: c.t_pupil_s)
 
 
-def cues_from_notifications(notifications: Iterable[Mapping], *, subject: str = "gazerobot.blink_cue") -> list[Cue]:
-    """Cues from recorded notifications (``notify.pldata``): ``subject`` with ``kind`` and ``timestamp``."""
+def cues_from_notifications(notifications: Iterable[Mapping], *, subject: str = "gazerobot.cue") -> list[Cue]:
+    """Cues from recorded notifications (``notify.pldata``): ``subject``, ``timestamp`` and the cue kind in
+    ``action`` (as the simulator records its cues) or ``kind``; notifications of other kinds are skipped."""
     cues = []
     for datum in notifications:
         if not isinstance(datum, Mapping) or datum.get("subject") != subject:
             continue
-        kind, t = datum.get("kind"), _cue_time(datum)
+        kind, t = datum.get("action", datum.get("kind")), _cue_time(datum)
         if kind in CUE_KINDS and t is not None:
             cues.append(Cue(t, kind))
     return sorted(cues, key=lambda c: c.t_pupil_s)
@@ -186,7 +187,7 @@ def cues_from_notifications(notifications: Iterable[Mapping], *, subject: str = 
 #: Blink timing used while searching the threshold: anything a person could produce on cue.
 _SEARCH_BLINK = BlinkParams(minimum_blink_duration_s=0.02, maximum_blink_duration_s=1.0,
                             minimum_double_blink_wait_s=0.0, maximum_double_blink_wait_s=1.5)
-_RESPONSE_CLUSTER_S = 1.2  # blinks of one response start within this of the first one
+_RESPONSE_GAP_S = 0.6  # blinks closer than this (offset to next onset) belong to one response
 
 
 @dataclass(frozen=True)
@@ -235,21 +236,29 @@ def _responses(samples: Sequence[OpennessSample], cues: Sequence[Cue], threshold
     results = []
     for cue in cues:
         lo, hi = np.searchsorted(onsets, [cue.t_pupil_s + window[0], cue.t_pupil_s + window[1]])
-        in_window = blinks[lo:hi]
-        response = tuple(b for b in in_window if b.onset_s - in_window[0].onset_s <= _RESPONSE_CLUSTER_S)
-        results.append(CueResult(cue, response, len(response) == CUE_KINDS[cue.kind]))
+        clusters: list[list[Blink]] = []
+        for b in blinks[lo:hi]:
+            if clusters and b.onset_s - clusters[-1][-1].offset_s < _RESPONSE_GAP_S:
+                clusters[-1].append(b)
+            else:
+                clusters.append([b])
+        # The answer is the first group of blinks of the asked size (a natural blink may come before it).
+        wanted = CUE_KINDS[cue.kind]
+        answer = next((c for c in clusters if len(c) == wanted), clusters[0] if clusters else [])
+        results.append(CueResult(cue, tuple(answer), len(answer) == wanted))
     return results
 
 
 def fit_blink_profile(samples: Sequence[OpennessSample], cues: Sequence[Cue], *,
-                      base: BlinkProfile = BlinkProfile(), response_window_s: tuple[float, float] = (0.1, 2.0),
+                      base: BlinkProfile = BlinkProfile(), response_window_s: tuple[float, float] = (0.1, 3.5),
                       min_cues: int = 4, min_fraction_correct: float = 0.8, n_thresholds: int = 30,
                       user: str = "", fitted_from: str = "") -> ProfileFit | NoProfileFit:
     """Fit ``shade_threshold`` and the blink timing windows from a recording with cued blinks.
 
     The threshold is searched on a grid between the open-eye closure level and the smallest cue-response peak:
-    each candidate is scored by how many cues got exactly the asked number of blinks (1 or 2) in
-    ``response_window_s`` after the cue, and the middle of the widest best-scoring run of thresholds wins (the
+    each candidate is scored by how many cues were answered in ``response_window_s`` after the cue by a group of
+    exactly the asked number of blinks (1 or 2; blinks less than 0.6 s apart form a group, and a natural blink
+    before the answer is passed over), and the middle of the widest best-scoring run of thresholds wins (the
     largest margin on both sides). The timing windows are then set around the durations and gaps the user
     produced on the correctly answered cues, with margins: ``[0.5·min, 1.3·max + 30 ms]`` for durations and
     ``[0.5·min, 1.3·max + 50 ms]`` for the wait between the two blinks of a double blink (kept from ``base``

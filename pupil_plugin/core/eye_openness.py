@@ -165,9 +165,15 @@ class OpennessSample:
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "OpennessSample":
-        """Strict inverse of :meth:`to_dict`; raises ``ValueError`` naming the bad key."""
+        """Strict inverse of :meth:`to_dict`; raises ``ValueError`` naming the bad key.
+
+        ``openness_raw`` and ``radius_px`` came later: when absent (older recordings) they default to ``openness``
+        and the Table 6 window.
+        """
         if not isinstance(data, Mapping):
             raise ValueError(f"an openness sample must be a mapping, got {type(data).__name__}")
+        data = {"radius_px": OpennessParams().shade_window_size_px, **data}
+        data.setdefault("openness_raw", data.get("openness"))
         values = {}
         for key in ("t_pupil_s", "openness", "shade", "closure_raw", "closure", "baseline", "openness_raw"):
             value = data.get(key)

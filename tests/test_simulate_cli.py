@@ -32,6 +32,17 @@ def test_simulate_writes_a_recording(tmp_path, capsys):
     assert str(out) in printed and "real time" in printed
 
 
+def test_blink_calibration_cues_are_not_robot_commands(tmp_path):
+    out = tmp_path / "rec"
+    argv = ["simulate", "--scenario", "blink-calibration", str(out), "--duration", "11.5", "--world-fps", "1",
+            "--no-depth", "--quiet"]
+    assert main(argv) == 0
+    truth = read_ground_truth(out)
+    assert truth["commands"] == []
+    assert [c["action"] for c in truth["cued_blinks"]] == ["blink", "blink"]
+    assert all(c["expected_goal"] is None for c in truth["cued_blinks"])
+
+
 def test_gaze_noise_option_sets_the_jitter(tmp_path):
     out = tmp_path / "rec"
     assert main(["simulate", "--scenario", "pick-and-place", str(out), "--gaze-noise-deg", "2.5", *QUICK]) == 0

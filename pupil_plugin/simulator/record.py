@@ -244,7 +244,9 @@ def _ground_truth(s: Scenario, eye_camera: EyeCamera, trace, observations, closu
             for f in fixations
         ],
         "blinks": [b.to_dict() for b in s.blinks],
-        "commands": [c.to_dict() for c in s.commands],
+        # Only what should move the robot is a command; cued calibration blinks have no goal.
+        "commands": [c.to_dict() for c in s.commands if c.expected_goal is not None],
+        "cued_blinks": [c.to_dict() for c in s.commands if c.expected_goal is None],
         "cues": list(s.cues),
         "group_poses": {name: np.asarray(T) for name, T in s.scene.group_poses.items()},
     }

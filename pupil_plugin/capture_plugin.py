@@ -228,6 +228,9 @@ class Gaze_Robot_Control(Plugin):
     def _unix_minus_pupil_s(self) -> float:
         return time.time() - self.g_pool.get_timestamp()
 
+    def _threaded(self) -> bool:
+        return self.settings.worker_thread
+
     def _rebuild(self) -> None:
         """(Re)build the pipeline from the settings; a bad setting leaves no pipeline and says why."""
         self._needs_rebuild = False
@@ -242,7 +245,7 @@ class Gaze_Robot_Control(Plugin):
         self._config, self._config_error = config, ""
         pipeline = Pipeline(config, tracker_id=self.settings.tracker_id,
                             unix_minus_pupil_s=self._unix_minus_pupil_s())
-        self._runner = PipelineRunner(pipeline, threaded=self.settings.worker_thread)
+        self._runner = PipelineRunner(pipeline, threaded=self._threaded())
         self._frame_t = -math.inf
         self._broadcast_openness_params()
 
@@ -317,11 +320,15 @@ class Gaze_Robot_Control(Plugin):
             self._last_gaze_norm = norm
 
     def _note_pupil(self, pupil) -> None:
-        if not pupil:
+        if pupil is None or len(pupil) == 0:  # Player: a Bisector or numpy array, never truth-tested
             return
         now = time.monotonic()
         for datum in pupil:
-            topic = datum.get("topic", "") if isinstance(datum, dict) else ""
+            try:
+                topic = datum.get("topic", "")  # a dict, or Player's Serialized_Dict (get needs its default)
+            except (AttributeError, TypeError):
+                continue
+            topic = topic if isinstance(topic, str) else ""
             if topic.startswith("pupil.0"):
                 self._pupil_seen_t[0] = now
             elif topic.startswith("pupil.1"):

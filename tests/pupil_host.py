@@ -1034,6 +1034,46 @@ class EyeHost(_Host):
         return results
 
 
+class SerializedDict:
+    """Pupil Player's ``file_methods.Serialized_Dict``: msgpack bytes read lazily; item access and ``get`` only
+    (no ``in``, no iteration, no ``len``), nested dicts read-only mapping proxies, lists tuples."""
+
+    __slots__ = ("_ser_data", "_data")
+
+    def __init__(self, python_dict):
+        self._ser_data = msgpack.packb(python_dict, use_bin_type=True)
+        self._data = None
+
+    @property
+    def serialized(self) -> bytes:
+        return self._ser_data
+
+    def _deser(self):
+        if self._data is None:
+            self._data = msgpack.unpackb(self._ser_data, use_list=False, strict_map_key=False,
+                                         object_hook=types.MappingProxyType)
+
+    def __getitem__(self, key):
+        self._deser()
+        return self._data[key]
+
+    def get(self, key, default):
+        try:
+            return self[key]
+        except KeyError:
+            return default
+
+    __iter__ = None  # numpy and ``in`` must not treat it as a container
+
+
+def player_window(datums_) -> np.ndarray:
+    """What Player's producers put into ``events["gaze"]``: a numpy object array of Serialized_Dicts."""
+    out = np.empty(len(datums_), dtype=object)
+    for i, d in enumerate(datums_):
+        out[i] = SerializedDict(d)
+    return out
+
+
 def link_hosts(*hosts) -> None:
     """Let the hosts (processes of one Capture) share one backbone's notifications, as Pupil's IPC does."""
     for host in hosts:
@@ -1097,7 +1137,8 @@ def is_msgpack_native(value) -> bool:
 
 
 __all__ = ["install", "Backbone", "CaptureHost", "EyeHost", "Frame", "eye_frame", "wait_until", "DRAWN",
-           "is_msgpack_native", "PUPIL_VERSION", "SimulatedSession", "link_hosts"]
+           "is_msgpack_native", "PUPIL_VERSION", "SimulatedSession", "link_hosts", "SerializedDict",
+           "player_window"]
 
 
 # ======================================================================================= simulated session ==

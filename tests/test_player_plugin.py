@@ -1,0 +1,133 @@
+"""The Player plugin over a recording the Capture plugin made in the harness (depth and openness from files)."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+import pupil_host
+from pupil_host import CaptureHost, EyeHost, SimulatedSession, link_hosts, player_window
+
+pupil_host.install()
+
+from pupil_plugin import pupil_datums as datums  # noqa: E402
+from pupil_plugin.capture_plugin import Gaze_Robot_Control  # noqa: E402
+from pupil_plugin.eye_plugin import Gaze_Robot_Eye_Openness  # noqa: E402
+from pupil_plugin.player_plugin import Gaze_Robot_Player  # noqa: E402
+from pupil_plugin.recording import DepthWriter, RecordingInfo, write_info  # noqa: E402
+from shared.messages import GoalPose  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """What Capture records with our plugins on: our streams, Pupil's gaze, depth from the source, the info file."""
+    session = SimulatedSession(seed=1)
+    root = tmp_path_factory.mktemp("capture")
+    world = CaptureHost(root)
+    eye = EyeHost(root, 0, backbone=world.backbone, get_timestamp=world.g_pool.get_timestamp)
+    link_hosts(world, eye)
+    world.set_capture(intrinsics=session.pupil_intrinsics(), frame_size=session.intrinsics.size)
+    world.add(Gaze_Robot_Control, {"worker_thread": False})
+    eye.add(Gaze_Robot_Eye_Openness)
+    assert world.backbone.wait_for_subscription(datums.OPENNESS_IPC_PREFIX)
+    rec = root / "rec"
+    world.start_recording(rec)
+    sent = session.run(world, eye)
+    world.stop_recording()
+    eye.close()
+    world.close()
+    with DepthWriter(rec, frame_size=session.intrinsics.size) as depth:
+        for t in session.world_t:
+            depth.write_m(session.depth_m, float(t))
+    write_info(rec, RecordingInfo(start_time_system_s=1.7e9, start_time_synced_s=float(session.t0_s),
+                                  duration_s=float(session.world_t[-1] - session.t0_s)))
+    return session, rec, sent
+
+
+def play(host, session, frames, *, gaze_windows=True):
+    sent: dict[str, list] = {}
+    g = 0
+    for i in frames:
+        frame, _depth = session.world_frame(i)
+        window = []
+        if gaze_windows:
+            while g < len(session.gaze) and session.gaze[g]["timestamp"] <= session.world_t[i]:
+                window.append(session.gaze[g])
+                g += 1
+        out = host.step(frame=frame, gaze=player_window(window), pupil=player_window([]))
+        for key, data in out.items():
+            if isinstance(data, list):
+                sent.setdefault(key, []).extend(data)
+    return sent
+
+
+@pytest.fixture
+def player(recording, tmp_path):
+    session, rec, _ = recording
+    copy = tmp_path / "rec"
+    shutil.copytree(rec, copy)  # Player writes into recordings: work on a copy
+    host = CaptureHost(tmp_path, app="player", rec_dir=copy)
+    host.set_capture(intrinsics=session.pupil_intrinsics(), frame_size=session.intrinsics.size)
+    yield host, session, copy
+    host.close()
+
+
+def test_player_reproduces_the_capture_goal_from_the_recording(player, recording):
+    host, session, _ = player
+    _, _, captured = recording
+    plugin = host.add(Gaze_Robot_Player)
+    assert plugin._depth is not None and plugin._openness is not None, plugin.status_lines()
+    sent = play(host, session, range(len(session.world_t)))
+    live = datums.message_from_datum(captured[datums.GOAL_KEY][0], GoalPose)
+    goals = [datums.message_from_datum(d, GoalPose) for d in sent[datums.GOAL_KEY]]
+    assert len(goals) == 1 and goals[0].target_id == live.target_id and goals[0].position_m == live.position_m
+    assert sent[datums.GOAL_KEY][0]["sent"] is False  # publishing only when enabled
+    assert plugin._status.pose_valid and plugin._link is None
+    # Unix time from info.player.json: start_time_system_s at the first Pupil timestamp
+    assert goals[0].t_unix_ns / 1e9 == pytest.approx(1.7e9 + sent[datums.GOAL_KEY][0]["timestamp"] - session.t0_s)
+
+
+def test_paused_frames_are_not_fed_twice_and_seeks_restart(player):
+    host, session, _ = player
+    plugin = host.add(Gaze_Robot_Player)
+    first = play(host, session, [0, 1, 2, 3])
+    again = play(host, session, [3, 3, 3], gaze_windows=False)  # paused
+    assert len(again.get(datums.HEADSET_POSE_KEY, [])) == 0
+    runner = plugin._runner
+    play(host, session, [1, 2])  # seek back
+    assert plugin._runner is not runner and plugin._status.frames >= 1
+    assert len(first[datums.HEADSET_POSE_KEY]) >= 3
+
+
+def test_a_recording_without_depth_or_openness_still_runs_and_says_so(player):
+    host, session, rec = player
+    for name in ("depth.pldata", "depth_timestamps.npy", "gazerobot_eye_openness.pldata",
+                 "gazerobot_eye_openness_timestamps.npy", "info.player.json"):
+        (rec / name).unlink()
+    plugin = host.add(Gaze_Robot_Player)
+    play(host, session, range(5))
+    lines = plugin.status_lines()["settings"]
+    assert "no depth.pldata" in lines and "blinks cannot be detected" in lines and "info.player.json" in lines
+    assert plugin._status.frames >= 3 and "no depth" in plugin._status.gaze_reason + plugin.status_lines()["pipeline"]
+
+
+def test_available_only_in_player(tmp_path, player):
+    host, _, _ = player
+    assert Gaze_Robot_Player.is_available_within_context(host.g_pool)
+    assert not Gaze_Robot_Control.is_available_within_context(host.g_pool)
+    capture = CaptureHost(tmp_path / "c")
+    try:
+        assert not Gaze_Robot_Player.is_available_within_context(capture.g_pool)
+    finally:
+        capture.close()
+    assert Gaze_Robot_Player.parse_pretty_class_name() == "Gaze Robot Control (Player)"
+
+
+def test_player_gaze_arrays_of_serialized_dicts_are_read(player):
+    host, session, _ = player
+    plugin = host.add(Gaze_Robot_Player)
+    play(host, session, range(6))
+    assert plugin._status.gaze_samples > 0 and plugin._status.invalid_inputs == 0
+    assert np.isfinite(plugin._status.t_pupil_s)

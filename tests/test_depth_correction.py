@@ -1,10 +1,15 @@
-"""Depth correction (thesis Eq. 4.1) and its fit, pinned to the thesis Table 1 and Table 4."""
+"""Depth correction (thesis Eq. 4.1), its fit pinned to the thesis Tables 1 and 4, and ``gaze-robot fit-depth``."""
 
 from __future__ import annotations
+
+import argparse
+import tomllib
 
 import numpy as np
 import pytest
 
+from pupil_plugin import fit_depth_cli
+from pupil_plugin.cli import SUBCOMMANDS
 from pupil_plugin.core.depth_correction import (
     THESIS_DEPTH_COEFFICIENTS,
     DepthCorrection,
@@ -12,6 +17,7 @@ from pupil_plugin.core.depth_correction import (
     fit_depth_correction,
     wall_statistics,
 )
+from pupil_plugin.recording.depth import DepthWriter
 
 # Thesis Table 1 (measured wall depth, 100 frames) and Table 4 (after the correction), millimetres.
 TRUE_MM = np.array([750.0, 1250.0, 1750.0, 2250.0, 2750.0])
@@ -94,8 +100,6 @@ def test_identity():
 
 
 def test_toml_snippet_round_trips():
-    import tomllib
-
     correction = DepthCorrection((-0.01581954, 0.08019901, 0.83551345, 0.0936048))
     parsed = tomllib.loads(correction.to_toml(comment="from 5 walls"))
     assert DepthCorrection(parsed["depth_correction"]["coefficients"]) == correction
@@ -145,3 +149,110 @@ def test_wall_statistics_uses_the_centre_and_the_valid_range():
         wall_statistics(np.zeros(4))
     with pytest.raises(ValueError):
         wall_statistics(np.zeros((4, 4)), roi_fraction=0)
+
+
+# --- gaze-robot fit-depth ---------------------------------------------------------------------------
+
+def main(argv):
+    """``gaze-robot fit-depth …`` without building every other subcommand's parser."""
+    assert argv[0] == "fit-depth" and SUBCOMMANDS["fit-depth"][0] == fit_depth_cli.__name__
+    parser = argparse.ArgumentParser(prog="gaze-robot fit-depth")
+    fit_depth_cli.add_arguments(parser)
+    return fit_depth_cli.run(parser.parse_args(argv[1:]))
+
+
+TRUE_M = [0.75, 1.25, 1.75, 2.25, 2.75]
+TABLE1_MEAN_M = [0.7406, 1.2685, 1.7841, 2.3033, 2.8389]
+TABLE1_STD_M = [0.0020, 0.0028, 0.0069, 0.0116, 0.0293]
+
+
+def raw_from_true(true_m):
+    """What the thesis camera reads for a true depth: the inverse of Eq. 4.1."""
+    grid = np.linspace(0.3, 4.0, 370001)
+    return np.interp(true_m, DepthCorrection().apply(grid), grid)
+
+
+def wall_frames(true_m, rng, *, frames=3, shape=(48, 64), std_m=0.004):
+    depth = raw_from_true(true_m) + rng.normal(0, std_m, (frames,) + shape)
+    depth[:, :, :4] = 0.0  # a stereo shadow at the edge, outside the central region anyway
+    return depth.astype(np.float32)
+
+
+def test_walls_in_npy_files_give_back_the_thesis_polynomial(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    args = ["fit-depth", "--out", str(tmp_path / "correction.toml")]
+    for i, true_m in enumerate(TRUE_M):
+        units = np.rint(wall_frames(true_m, rng) * 1000).astype(np.uint16)  # millimetre units, as the D400 gives
+        np.save(tmp_path / f"wall{i}.npy", units)
+        args += ["--wall", str(true_m), str(tmp_path / f"wall{i}.npy")]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "RMS residual" in printed and "wrote" in printed
+    snippet = tomllib.loads((tmp_path / "correction.toml").read_text())
+    coefficients = snippet["depth_correction"]["coefficients"]
+    np.testing.assert_allclose(coefficients, THESIS_DEPTH_COEFFICIENTS, atol=0.01)
+    corrected = DepthCorrection(coefficients).apply(raw_from_true(np.array(TRUE_M)))
+    np.testing.assert_allclose(corrected, TRUE_M, atol=0.002)
+
+
+def test_a_recording_with_a_depth_stream_is_a_capture(tmp_path):
+    rng = np.random.default_rng(1)
+    args = ["fit-depth", "--degree", "1", "--out", str(tmp_path / "c.toml"), "--section", "camera.depth"]
+    for true_m in (1.0, 2.0, 3.0):
+        rec = tmp_path / f"rec{true_m}"
+        rec.mkdir()
+        with DepthWriter(rec, frame_size=(64, 48)) as writer:
+            for k, frame in enumerate(wall_frames(true_m, rng, std_m=0.0)):
+                writer.write_m(1.02 * frame / raw_from_true(true_m) * true_m, k / 30)  # a 2 % scale error
+        args += ["--wall", str(true_m), str(rec)]
+    assert main(args) == 0
+    coefficients = tomllib.loads((tmp_path / "c.toml").read_text())["camera"]["depth"]["coefficients"]
+    np.testing.assert_allclose(coefficients, [1 / 1.02, 0.0], atol=2e-3)
+
+
+def test_pairs_from_csv_with_a_header_and_weights(tmp_path, capsys):
+    table = tmp_path / "walls.csv"
+    std = TABLE1_STD_M
+    rows = "".join(f"{t},{m},{s}\n" for t, m, s in zip(TRUE_M, TABLE1_MEAN_M, std))
+    table.write_text("true_m,measured_m,std_m\n" + rows)
+    assert main(["fit-depth", "--pairs", str(table), "--weighted"]) == 0
+    out = capsys.readouterr().out
+    snippet = tomllib.loads(out[out.index("[depth_correction]"):])
+    expected = np.polyfit(TABLE1_MEAN_M, TRUE_M, 3, w=1 / np.array(std))  # inverse-variance least squares
+    np.testing.assert_allclose(snippet["depth_correction"]["coefficients"], expected, rtol=1e-5)
+    assert "2750.0" in out and "2838.9" in out
+
+
+@pytest.mark.parametrize(
+    ("content", "extra", "code", "message"),
+    [
+        ("1,1\n2,2\n", [], 1, "distinct"),  # too few distances for a cubic
+        ("a,b\nx,y\n", [], 2, "not numbers"),
+        ("", [], 2, "no rows"),
+        ("1,2,3,4\n", [], 2, "expected true_m"),
+        ("1,1\n2,2\n3,3\n4,4\n", ["--weighted"], 2, "standard deviation"),
+    ],
+)
+def test_bad_pairs(tmp_path, capsys, content, extra, code, message):
+    table = tmp_path / "pairs.csv"
+    table.write_text(content)
+    assert main(["fit-depth", "--pairs", str(table)] + extra) == code
+    assert message in capsys.readouterr().err
+
+
+def test_bad_captures(tmp_path, capsys):
+    assert main(["fit-depth"]) == 2
+    assert "either --wall" in capsys.readouterr().err
+    assert main(["fit-depth", "--wall", "one", str(tmp_path)]) == 2
+    assert "must be a number" in capsys.readouterr().err
+    assert main(["fit-depth", "--wall", "1.0", str(tmp_path / "missing.npy")]) == 2
+    assert "expected a recording folder or a .npy" in capsys.readouterr().err
+    assert main(["fit-depth", "--wall", "1.0", str(tmp_path)]) == 2
+    assert "no readable depth stream" in capsys.readouterr().err
+    np.save(tmp_path / "empty.npy", np.zeros((4, 5, 6)))
+    assert main(["fit-depth", "--wall", "1.0", str(tmp_path / "empty.npy")]) == 2
+    assert "no valid depth" in capsys.readouterr().err
+    np.save(tmp_path / "flat.npy", np.zeros(7))
+    assert main(["fit-depth", "--wall", "1.0", str(tmp_path / "flat.npy")]) == 2
+    assert "(H, W)" in capsys.readouterr().err
+    assert main(["fit-depth", "--pairs", str(tmp_path / "none.csv"), "--roi", "0"]) == 2

@@ -15,6 +15,7 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "calibrate-blinks": ("pupil_plugin.calibrate_blinks_cli", "fit a per-user blink profile from a cued recording"),
     "simulate": ("pupil_plugin.simulate_cli", "generate a simulated Pupil recording with ground truth"),
+    "install-plugin": ("pupil_plugin.install_plugin_cli", "install the Pupil Capture/Player plugin for Pupil's Python"),
     "fit-depth": ("pupil_plugin.fit_depth_cli", "fit the depth correction polynomial from captures of a wall"),
 }
 

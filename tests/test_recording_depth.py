@@ -166,3 +166,19 @@ def test_conversions_check_shapes(bad):
         depth_units_from_m(bad)
     with pytest.raises(ValueError):
         depth_m_from_units(bad.astype(np.uint16))
+
+
+def test_coarse_frames_read_back_as_their_exact_upsampling(tmp_path):
+    from pupil_plugin.recording.depth import DepthReader, DepthWriter
+
+    rng = np.random.default_rng(4)
+    coarse = rng.integers(0, 4000, size=(38, 67), dtype=np.uint16)
+    with DepthWriter(tmp_path, frame_size=(128, 72)) as writer:
+        writer.write_units_coarse(coarse, 1.0)
+        writer.write_units(np.full((72, 128), 7, np.uint16), 2.0)  # full-size frames mix freely
+        with pytest.raises(ValueError, match="no larger"):
+            writer.write_units_coarse(np.zeros((80, 10), np.uint16), 3.0)
+    reader = DepthReader(tmp_path)
+    assert np.array_equal(reader.units(0), cv2.resize(coarse, (128, 72), interpolation=cv2.INTER_NEAREST_EXACT))
+    assert np.array_equal(reader.units(1), np.full((72, 128), 7, np.uint16))
+    reader.close()

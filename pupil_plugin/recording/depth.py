@@ -40,6 +40,8 @@ __all__ = [
 
 DEPTH_STREAM = "depth"
 DEPTH_FORMAT = "png16"
+#: The only upsampling a record stored on a coarser grid may ask for (``cv2.INTER_NEAREST_EXACT``).
+UPSAMPLING = "nearest_exact"
 #: RealSense D400 default ``depth_units``: 1 mm per unit, 65.535 m at most.
 DEFAULT_DEPTH_UNIT_M = 0.001
 MAX_DEPTH_UNITS = np.iinfo(np.uint16).max
@@ -161,6 +163,32 @@ class DepthWriter:
         """Append one frame of metric depth (height, width) float; NaN / ≤ 0 = no depth."""
         self.write_units(depth_units_from_m(depth_m, self.depth_unit_m), t_pupil_s)
 
+    def write_units_coarse(self, coarse_units, t_pupil_s: float) -> None:
+        """Append one frame stored on a coarser grid whose nearest-exact upsampling *is* the frame.
+
+        Depth aligned to a colour image has more pixels than the depth sensor measured (a D435's 848×480
+        covers 1280×720 colour pixels with about 670×380 samples). When the aligned frame is exactly
+        ``cv2.resize(coarse, frame_size, interpolation=cv2.INTER_NEAREST_EXACT)`` — as the simulator makes
+        it — storing ``coarse`` is lossless and several times cheaper to encode. The reader upsamples.
+        """
+        t = check_next_time(t_pupil_s, self._last_t, what="depth")
+        units = np.asarray(coarse_units)
+        width, height = self.frame_size
+        if units.dtype != np.uint16 or units.ndim != 2 or not (0 < units.shape[0] <= height and
+                                                              0 < units.shape[1] <= width):
+            raise ValueError(f"coarse depth must be uint16 (h, w) no larger than ({height}, {width}), "
+                             f"got {units.dtype} {units.shape}")
+        self._writer.append({
+            "topic": DEPTH_STREAM, "timestamp": t, "format": DEPTH_FORMAT, "depth_unit_m": self.depth_unit_m,
+            "width": width, "height": height, "png": encode_depth_png(units),
+            "stored_size": [int(units.shape[1]), int(units.shape[0])], "upsampling": UPSAMPLING,
+        })
+        self._last_t = t
+
+    def write_m_coarse(self, coarse_depth_m, t_pupil_s: float) -> None:
+        """:meth:`write_units_coarse` for metric depth."""
+        self.write_units_coarse(depth_units_from_m(coarse_depth_m, self.depth_unit_m), t_pupil_s)
+
     def close(self) -> None:
         self._writer.close()
 
@@ -234,10 +262,21 @@ class DepthReader:
         self._check_header(datum, index)
         units = cv2.imdecode(np.frombuffer(datum["png"], dtype=np.uint8), cv2.IMREAD_UNCHANGED)
         width, height = self.frame_size
-        if units is None or units.dtype != np.uint16 or units.shape != (height, width):
+        stored = datum.get("stored_size")
+        if stored is not None:
+            if (datum.get("upsampling") != UPSAMPLING or not isinstance(stored, list) or len(stored) != 2
+                    or not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v for v in stored)
+                    or stored[0] > width or stored[1] > height):
+                raise DecodeError(f"{self.path.name} record {index}: bad coarse grid {stored!r} / "
+                                  f"upsampling {datum.get('upsampling')!r}")
+            expected = (stored[1], stored[0])
+        else:
+            expected = (height, width)
+        if units is None or units.dtype != np.uint16 or units.shape != expected:
             got = "undecodable bytes" if units is None else f"{units.dtype} {units.shape}"
-            raise DecodeError(f"{self.path.name} record {index}: PNG holds {got}, expected uint16 "
-                              f"({height}, {width})")
+            raise DecodeError(f"{self.path.name} record {index}: PNG holds {got}, expected uint16 {expected}")
+        if stored is not None:
+            units = cv2.resize(units, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
         return units
 
     def depth_m(self, index: int) -> np.ndarray:

@@ -144,6 +144,10 @@ class RecordingWriter:
         """Append a metric depth frame ((H, W) float metres, NaN / ≤ 0 = none)."""
         self._depth_writer().write_m(depth_m, t_pupil_s)
 
+    def write_depth_m_coarse(self, coarse_depth_m, t_pupil_s: float) -> None:
+        """Append a depth frame stored on a coarser grid (see ``DepthWriter.write_units_coarse``)."""
+        self._depth_writer().write_m_coarse(coarse_depth_m, t_pupil_s)
+
     def write_depth_units(self, depth_units, t_pupil_s: float) -> None:
         """Append a depth frame in the stream's units ((H, W) uint16, 0 = none)."""
         self._depth_writer().write_units(depth_units, t_pupil_s)

@@ -172,7 +172,8 @@ def record_scenario(scenario: Scenario, out_dir, *, progress=None) -> Simulation
             writer.write_frame("world", rendered.bgr, float(t_world))
             tick = clock.add("write_world", tick)
             if s.record_depth:
-                writer.write_depth_m(rendered.depth_m, float(t_world))
+                # Lossless and ~4x cheaper to encode: the aligned depth is the coarse grid upsampled.
+                writer.write_depth_m_coarse(rendered.depth_coarse_m, float(t_world))
                 tick = clock.add("write_depth", tick)
             for marker_id, corners in zip(rendered.markers.ids, rendered.markers.corners_px):
                 marker_rows.append((j, int(marker_id), corners))

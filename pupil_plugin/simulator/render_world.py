@@ -78,6 +78,9 @@ class RenderedFrame:
     intrinsics : CameraIntrinsics
         The colour camera's (depth shares them).
     markers : MarkerTruth
+    depth_coarse_m : (h, w) float32
+        The measured depth on the depth sensor's own angular grid; ``depth_m`` is exactly its
+        ``cv2.INTER_NEAREST_EXACT`` upsampling to the colour size (what a recording stores losslessly).
     depth_true_m : (H, W) float32 or None
         Exact depth of the surface seen by each colour pixel (0 = none); with ``render(..., truth=True)``.
     face_id : (H, W) uint8 or None
@@ -89,6 +92,7 @@ class RenderedFrame:
     T_world_camera: np.ndarray
     intrinsics: CameraIntrinsics
     markers: MarkerTruth
+    depth_coarse_m: np.ndarray | None = None
     depth_true_m: np.ndarray | None = None
     face_id: np.ndarray | None = None
 
@@ -227,7 +231,7 @@ class WorldRenderer:
         if truth:
             face_id = ids
             depth_true = self._plane_depth(faces, ids, self._ray_x, self._ray_y)
-        return RenderedFrame(bgr, depth_m, T_world_camera.copy(), self.color, markers, depth_true, face_id)
+        return RenderedFrame(bgr, depth_m, T_world_camera.copy(), self.color, markers, depth_low, depth_true, face_id)
 
     def raycast(self, T_world_camera, origins_camera_m, directions_camera) -> RayHits:
         """First surface along rays given in the camera frame (e.g. a gaze ray); hits come back in the world frame.

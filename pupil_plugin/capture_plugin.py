@@ -13,9 +13,10 @@ before the Recorder (0.9), so what it adds to ``events`` is both published on th
 3. the menu's live status is refreshed.
 
 A goal is sent only when robot control is on and the daemon's liveliness token is present; otherwise it is
-recorded with ``sent = false`` and the reason, and the menu says why. Goal and command sequence numbers start
-at the Unix time in microseconds, so they keep increasing across restarts of Capture (the daemon refuses
-replays).
+recorded with ``sent = false`` and the reason, and the menu says why. Goal sequence numbers are the pipeline's
+(the goal's Unix time in milliseconds, so the replay numbers a recording's goals alike); command sequence
+numbers are the Unix time in milliseconds too. Both keep increasing across restarts of Capture (the daemon
+refuses replays).
 
 Pupil has no guard around plugin callbacks: an exception kills the world process. Every callback here catches
 everything, logs it once with context and shows it in the menu. Nothing happens at import (the file is imported
@@ -412,8 +413,8 @@ class Gaze_Robot_Control(Plugin):
             if output.detections is not None:
                 self._update_overlay(output)
 
-    def _next_sequence(self) -> int:
-        self._sequence = max(self._sequence + 1, time.time_ns() // 1000)
+    def _next_command_sequence(self) -> int:
+        self._sequence = max(self._sequence + 1, time.time_ns() // 1_000_000)
         return self._sequence
 
     def _not_sent_reason(self) -> str:
@@ -427,7 +428,6 @@ class Gaze_Robot_Control(Plugin):
         return ""
 
     def _on_goal(self, goal: GoalPose, out) -> None:
-        goal = replace(goal, sequence=self._next_sequence())
         t_pupil = goal.t_unix_ns / 1e9 - self._runner.pipeline.unix_minus_pupil_s
         reason = self._not_sent_reason()
         if not reason:
@@ -443,7 +443,7 @@ class Gaze_Robot_Control(Plugin):
 
     def command(self, kind: str) -> None:
         """A menu button: stop / home / gripper_open / gripper_close."""
-        command = ArmCommand(sequence=self._next_sequence(), t_unix_ns=time.time_ns(), kind=CommandKind(kind),
+        command = ArmCommand(sequence=self._next_command_sequence(), t_unix_ns=time.time_ns(), kind=CommandKind(kind),
                              tracker_id=self.settings.tracker_id)
         reason = self._not_sent_reason()
         if not reason:

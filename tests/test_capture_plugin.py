@@ -152,7 +152,7 @@ def test_goal_and_buttons_reach_a_live_daemon(hosts, session):
         assert len(goals) == 1 and goals[0]["sent"] is True, goals
         got = daemon.recv(daemon.goals, GoalPose)
         assert got is not None and got.target_id == "marker:7" and got.tracker_id == "t1"
-        assert got.sequence == goals[0]["sequence"] and got.sequence > 10**15  # µs since the epoch
+        assert got.sequence == goals[0]["sequence"] and got.sequence > 10**12  # ms since the epoch
 
         home = next(e for e in plugin.menu.walk() if isinstance(e, pupil_host.Button) and e.label == "Home")
         home.press()
@@ -160,7 +160,7 @@ def test_goal_and_buttons_reach_a_live_daemon(hosts, session):
         command = datums.message_from_datum(out[datums.COMMAND_KEY][0], ArmCommand)
         assert command.kind is CommandKind.HOME and out[datums.COMMAND_KEY][0]["sent"] is True
         received = daemon.recv(daemon.commands, ArmCommand)
-        assert received.kind is CommandKind.HOME and received.sequence > got.sequence
+        assert received.kind is CommandKind.HOME and received.sequence > 10**12  # its own sequence space, ms
     finally:
         world.close()
         daemon.close()

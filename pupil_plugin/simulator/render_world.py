@@ -427,13 +427,8 @@ def _pixel_grid(width: int, height: int) -> np.ndarray:
 
 def _normalised(camera: CameraIntrinsics, pixels) -> tuple[np.ndarray, np.ndarray]:
     """Undistorted normalised image coordinates (x̃, ỹ) (the ray (x̃, ỹ, 1)) of delivered pixels (N, 2)."""
-    if camera.has_distortion:
-        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-        xy = cv2.undistortPoints(pixels.reshape(-1, 1, 2), camera.K, camera.D, None, None, None, criteria)
-        xy = xy.reshape(-1, 2)
-    else:
-        xy = (pixels - (camera.cx, camera.cy)) / (camera.fx, camera.fy)
-    return xy[:, 0], xy[:, 1]
+    rays = camera.rays(pixels)  # iterates the undistortion to convergence, on OpenCV 4.8 and 5.x alike
+    return rays[:, 0], rays[:, 1]
 
 
 def _clip(polygon, planes) -> np.ndarray:

@@ -60,31 +60,37 @@ def _timing(name: str, seconds) -> Timing:
     return Timing(name, float(np.median(ms)), float(np.percentile(ms, 95)), len(ms))
 
 
-def measure_speed(resolution=(1920, 1080), n: int = 120, *, head: str = "sway",
+def measure_speed(resolution=(1920, 1080), n: int = 120, *, head: str = "sway", image_noise_std: float = 2.0,
                   params: LocalizerParams = LocalizerParams()) -> dict:
     """Median / p95 of the localisation step and of a full-frame ``detectMarkers``, interleaved frame by frame."""
     workspace = load_workspace(default_workspace_path())
-    intrinsics, times, frames = _frames(resolution, n, head=head)
+    intrinsics, times, frames = _frames(resolution, n, head=head, image_noise_std=image_noise_std)
     baseline = make_aruco_detector(workspace.dictionary)
     localizer = HeadsetLocalizer(workspace, intrinsics, params)
-    base_s, ours_s = [], []
+    base_s, ours_s, base_cpu, ours_cpu = [], [], [], []
     found_base = found_both = poses = full_frames = 0
     for t, frame in zip(times, frames):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         _, ids, _ = baseline.detectMarkers(frame.bgr)
         base_s.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        base_cpu.append(time.process_time() - c0)
+        t0, c0 = time.perf_counter(), time.process_time()
         result = localizer.update(frame.bgr, frame.depth_m, float(t))
         ours_s.append(time.perf_counter() - t0)
+        ours_cpu.append(time.process_time() - c0)
         base_ids = set() if ids is None else set(ids.reshape(-1).tolist())
         found_base += len(base_ids)
         found_both += len(base_ids & set(result.detections.ids.tolist()))
         poses += bool(result)
         full_frames += result.detections.full_frame
     ours, base = _timing("localisation step (ours)", ours_s), _timing("full-frame detectMarkers", base_s)
+    # CPU time of this process too: on a shared machine wall-clock medians move with other people's load.
+    ours_c, base_c = _timing("ours (CPU)", ours_cpu), _timing("baseline (CPU)", base_cpu)
     return {
-        "resolution": f"{resolution[0]}x{resolution[1]}", "head": head, "frames": n,
-        "ours": ours.as_dict(), "baseline": base.as_dict(), "ratio_median": ours.median_ms / base.median_ms,
+        "resolution": f"{resolution[0]}x{resolution[1]}", "head": head, "image_noise_std": image_noise_std,
+        "frames": n, "ours": ours.as_dict(), "baseline": base.as_dict(),
+        "ratio_median": ours.median_ms / base.median_ms, "ours_mean_ms": float(np.mean(ours_s) * 1e3),
+        "ratio_median_cpu": ours_c.median_ms / base_c.median_ms,
         "recall_vs_full_frame": found_both / max(found_base, 1), "markers_full_frame": found_base,
         "poses": poses, "full_frame_scans": full_frames, "cv2_threads": cv2.getNumThreads(),
     }
@@ -163,12 +169,14 @@ def main(argv=None) -> dict:
     results = {"opencv": cv2.__version__}
     if not args.accuracy:
         speed = []
-        for resolution, head in (((1280, 720), "sway"), ((1920, 1080), "sway"), ((1920, 1080), "look-around")):
-            row = measure_speed(resolution, args.frames or 120, head=head)
+        for resolution, head, noise in (((1280, 720), "sway", 2.0), ((1920, 1080), "sway", 2.0),
+                                        ((1920, 1080), "look-around", 2.0), ((1920, 1080), "sway", 6.0)):
+            row = measure_speed(resolution, args.frames or 120, head=head, image_noise_std=noise)
             speed.append(row)
-            print(f"{row['resolution']} {head}: ours median {row['ours']['median_ms']:.2f} ms p95 "
-                  f"{row['ours']['p95_ms']:.2f} ms | full-frame detectMarkers median {row['baseline']['median_ms']:.2f}"
-                  f" ms p95 {row['baseline']['p95_ms']:.2f} ms | ratio {row['ratio_median']:.3f} | recall "
+            print(f"{row['resolution']} {head}, image noise {noise:g}: ours median {row['ours']['median_ms']:.2f} ms "
+                  f"p95 {row['ours']['p95_ms']:.2f} ms mean {row['ours_mean_ms']:.2f} ms | full-frame detectMarkers "
+                  f"median {row['baseline']['median_ms']:.2f} ms p95 {row['baseline']['p95_ms']:.2f} ms | ratio "
+                  f"{row['ratio_median']:.3f} (CPU {row['ratio_median_cpu']:.3f}) | recall "
                   f"{row['recall_vs_full_frame']:.4f} of {row['markers_full_frame']} | poses {row['poses']}/"
                   f"{row['frames']} | full-frame scans {row['full_frame_scans']} | cv2 threads {row['cv2_threads']}")
         results["speed"] = speed

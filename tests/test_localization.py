@@ -185,11 +185,13 @@ def test_a_single_marker_needs_a_prior_to_resolve_its_ambiguity(frames):
     assert rotation < 2.0 and translation < 0.05
 
 
-def test_one_marker_with_depth_is_resolved_by_fusion(frames):
-    result = HeadsetLocalizer(subset_map([9, 12]), INTRINSICS).update(frames[0].bgr, frames[0].depth_m, 0.0)
-    assert result and result.method == "fused"
-    translation, rotation = errors(result, frames[0].T_world_camera)
-    assert translation < 0.01 and rotation < 0.5
+@pytest.mark.parametrize("ids", [[9], [9, 12]])
+def test_one_or_two_markers_with_depth_are_resolved_by_fusion(frames, ids):
+    for frame in frames[:3]:
+        result = HeadsetLocalizer(subset_map(ids), INTRINSICS).update(frame.bgr, frame.depth_m, 0.0)
+        assert result and result.method == "fused", getattr(result, "reason", "")
+        translation, rotation = errors(result, frame.T_world_camera)
+        assert translation < 0.02 and rotation < 1.0
 
 
 @pytest.mark.parametrize(

@@ -255,11 +255,12 @@ def test_discovery_finds_an_unpredicted_marker_within_one_cycle():
     grid = (3, 2)
     tracked = [(0, square((150, 120), 40))]
     newcomer = (9, square((800, 450), 36))
-    tracker = TrackingMarkerDetector(intrinsics_for(size), params=TrackingParams(discovery_grid=grid))
+    params = TrackingParams(discovery_grid=grid, discovery_every=2)
+    tracker = TrackingMarkerDetector(intrinsics_for(size), params=params)
     tracker.detect(render(size, tracked))
     image = render(size, tracked + [newcomer])
-    seen = [9 in tracker.detect(image).ids for _ in range(grid[0] * grid[1])]
-    assert any(seen)
+    seen = [9 in tracker.detect(image).ids for _ in range(grid[0] * grid[1] * params.discovery_every)]
+    assert any(seen) and not seen[0]  # the first call scans no tile
     # Once found it is tracked in every later frame.
     assert all(seen[seen.index(True):])
     assert all(9 in tracker.detect(image).ids for _ in range(3))
@@ -294,6 +295,7 @@ def test_detector_parameters_and_dictionaries_by_name():
 @pytest.mark.parametrize("kwargs", [
     {"padding_px": -1}, {"track_search_px": 0}, {"memory_frames": -1},
     {"discovery_grid": (2, 0)}, {"discovery_grid": (1.5, 2)}, {"min_found_fraction": 2},
+    {"discovery_every": 0}, {"discovery_scale": 0.1},
 ])
 def test_tracking_params_are_checked(kwargs):
     with pytest.raises(ValueError):

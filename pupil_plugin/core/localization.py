@@ -2,11 +2,13 @@
 
 Per frame (:meth:`HeadsetLocalizer.update`):
 
-1. detect markers, looking first where the last pose says they are (:class:`~pupil_plugin.core.markers.TrackingMarkerDetector`);
+1. detect markers, following those the predicted pose puts in view
+   (:class:`~pupil_plugin.core.markers.TrackingMarkerDetector`);
 2. keep markers of the map, drop duplicated ids;
-3. 3D corners from depth: a robust plane through the depth inside each marker (:mod:`~pupil_plugin.core.marker_depth`);
-4. with at least ``min_depth_markers`` markers carrying depth: Horn's absolute orientation over their corners,
-   rejecting markers that disagree with the others (leave-one-out residuals); then, for ``method="fused"``, a
+3. 3D corners from depth: a robust plane through the depth inside each marker
+   (:mod:`~pupil_plugin.core.marker_depth`);
+4. with at least ``min_depth_markers`` markers carrying depth (one for ``fused``): Horn's absolute orientation over
+   their corners, rejecting markers that disagree with the others (leave-one-out residuals); then, for ``fused``, a
    joint refinement of the pose that minimises reprojection error of every map marker and the depth residual of
    those with depth, each weighted by its noise;
 5. otherwise PnP on the undistorted corners (IPPE for one marker, SQPnP + Levenberg–Marquardt for more);
@@ -22,6 +24,7 @@ Every failure is a :class:`NoEstimate` with a reason; nothing raises for bad fra
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 from typing import Mapping
 
@@ -34,7 +37,6 @@ from pupil_plugin.core.horn import horn_absolute_orientation
 from pupil_plugin.core.marker_depth import MarkerCorners3D, MarkerDepthParams, marker_corners_3d
 from pupil_plugin.core.markers import MarkerDetections, TrackingMarkerDetector, TrackingParams
 from shared.geometry import (
-    invert_transform,
     matrix_from_rotvec,
     rotation_angle_between,
     rotvec_from_matrix,
@@ -102,12 +104,12 @@ class MarkerMap:
         ids, corners = workspace.static_corners_world()
         return cls(ids, corners, workspace.dictionary, float(workspace.marker_size_m))
 
-    @property
+    @functools.cached_property
     def sizes_m(self) -> np.ndarray:
         """Mean side of each marker (N,), metres."""
         return np.linalg.norm(self.corners_world_m - np.roll(self.corners_world_m, -1, axis=1), axis=2).mean(axis=1)
 
-    @property
+    @functools.cached_property
     def normals_world(self) -> np.ndarray:
         """Unit normal of each marker (N, 3), out of its printed face, world frame."""
         c = self.corners_world_m
@@ -130,7 +132,8 @@ class LocalizerParams:
     method : {"fused", "horn", "pnp"}
         Estimator when depth is usable; without usable depth PnP is the fallback for every method.
     min_depth_markers : int
-        Markers with valid depth needed for Horn / fused (one marker's rotation from depth is poor).
+        Markers with valid depth needed for a Horn estimate (one marker's rotation from depth is poor); the fused
+        refinement starts from one, the image fixing the rotation and depth resolving the single-marker ambiguity.
     marker_gate_m : float
         A marker whose corners lie farther than this (RMS) from the fit of the other markers is an outlier…
     marker_gate_factor : float
@@ -391,13 +394,17 @@ class HeadsetLocalizer:
             sizes = np.full(len(detections), np.nan if self.marker_map.other_marker_size_m is None
                             else self.marker_map.other_marker_size_m)
             sizes[index >= 0] = self.marker_map.sizes_m[index[index >= 0]]
-            measured = np.flatnonzero(np.isfinite(sizes) & ~np.isin(detections.ids, list(duplicated)))
+            if self.params.method == "pnp":
+                sizes[index >= 0] = np.nan  # the pose does not use depth: measure only markers outside the map
+            unique = np.array([i not in duplicated for i in detections.ids.tolist()], dtype=bool)
+            measured = np.flatnonzero(np.isfinite(sizes) & unique)
             all_depth = marker_corners_3d(depth_m, detections.corners_px[measured], self.intrinsics, sizes[measured],
                                           correction=self.params.correction, params=self.params.depth,
                                           undistorted_px=detections.undistorted_px[measured],
                                           expected_normals_camera=self._expected_normals(index[measured], predicted))
             corners_camera[measured] = all_depth.corners_camera_m
-            depth3d = _rows_of(all_depth, np.searchsorted(measured, rows))
+            if self.params.method != "pnp":
+                depth3d = _rows_of(all_depth, np.searchsorted(measured, rows))
         solve = _Solve(self, world, pixels, marker_ids, depth3d, t)
         estimate = solve.run()
         self._noise = solve.noise
@@ -456,7 +463,7 @@ class HeadsetLocalizer:
             return None, None
         corners = _to_camera(T_world_camera, self.marker_map.corners_world_m)
         # Markers seen from behind, or behind the camera, cannot be detected: do not look for them.
-        normal = np.cross(corners[:, 3] - corners[:, 0], corners[:, 1] - corners[:, 0])  # out of the face
+        normal = self.marker_map.normals_world @ T_world_camera[:3, :3]  # out of the face, camera frame
         facing = np.einsum("nd,nd->n", normal, corners.mean(axis=1)) < 0
         in_front = np.all(corners[..., 2] > self.params.min_z_m, axis=1)
         keep = facing & in_front
@@ -548,8 +555,12 @@ class _Solve:
     def run(self) -> _Estimate | _Failure:
         p = self.params
         with_depth = np.zeros(len(self.ids), bool) if self.depth3d is None else self.depth3d.valid.copy()
-        if p.method != "pnp" and with_depth.sum() >= p.min_depth_markers:
-            horn = self.horn(with_depth)
+        # One marker's depth gives Horn a poor rotation, but the image fixes that in the fused refinement, and
+        # depth resolves the single marker's two-fold ambiguity PnP cannot.
+        needed = 1 if p.method == "fused" else p.min_depth_markers
+        if p.method != "pnp" and with_depth.sum() >= needed:
+            # The fused estimate is gated after the refinement: Horn's own gate would only cost time.
+            horn = self.horn(with_depth, gated=p.method == "horn")
             if horn:
                 return self.fused(horn, with_depth) if p.method == "fused" else horn
             if p.method == "horn":
@@ -558,7 +569,9 @@ class _Solve:
 
     # --- Horn with outlier rejection over markers ----------------------------------------------------
 
-    def horn(self, with_depth: np.ndarray) -> _Estimate | _Failure:
+    def horn(self, with_depth: np.ndarray, *, gated: bool = True) -> _Estimate | _Failure:
+        """Horn over the corners of the markers with depth; ``gated=False`` skips the final reprojection gate
+        (a start for the fused refinement, which is gated itself)."""
         p = self.params
         active = with_depth.copy()
         camera = self.depth3d.corners_camera_m
@@ -605,6 +618,8 @@ class _Solve:
         rms = float(np.sqrt(np.mean(marker_rms[active] ** 2)))
         if rms > p.max_residual_rms_m:
             return _Failure(f"Horn residual {rms * 1000:.1f} mm RMS exceeds {p.max_residual_rms_m * 1000:.0f} mm")
+        if not gated:
+            return _Estimate(T_world_camera, "horn", active, rms, float("nan"))
         return self._gate(T_world_camera, "horn", active, residual_rms_m=rms)
 
     def _marker_rms(self, T_world_camera: np.ndarray, camera: np.ndarray) -> np.ndarray:
@@ -629,7 +644,7 @@ class _Solve:
                 break
             self.reject(worst, f"outlier: reprojects {errors[worst]:.1f} px RMS off the other markers' pose")
             active[worst] = False
-        return self._gate(invert_transform(T_camera_world), "pnp", active)
+        return self._gate(_inverse(T_camera_world), "pnp", active)
 
     def _pnp_many(self, active: np.ndarray) -> np.ndarray | None:
         object_points = self.world[active].reshape(-1, 1, 3)
@@ -647,7 +662,7 @@ class _Solve:
                                                           flags=cv2.SOLVEPNP_IPPE)
         if count == 0:
             return _Failure("PnP (IPPE) found no solution for the single marker")
-        candidates = [invert_transform(_transform_from_rvec(r, t)) for r, t in zip(rvecs, tvecs)]
+        candidates = [_inverse(_transform_from_rvec(r, t)) for r, t in zip(rvecs, tvecs)]
         errors = np.asarray(errors, dtype=np.float64).reshape(-1)
         choice = 0
         if count > 1 and errors[1] < self.params.pnp_ambiguity_ratio * max(errors[0], 1e-3):
@@ -670,12 +685,15 @@ class _Solve:
         """Refine Horn's pose on reprojection of every marker plus depth of the markers Horn used."""
         p = self.params
         depth_markers = horn.used
-        T_camera_world = invert_transform(horn.T_world_camera)
-        errors = self._marker_reprojection(T_camera_world)
-        # Markers without depth join if the depth pose already puts them where they are seen.
-        image_markers = depth_markers | (~with_depth & (errors <= p.max_reprojection_rms_px))
-        for k in np.flatnonzero(~with_depth & ~image_markers):
-            self.reject(k, f"{self.depth3d.reasons[k]}; reprojects {errors[k]:.1f} px off the depth markers' pose")
+        T_camera_world = _inverse(horn.T_world_camera)
+        image_markers = depth_markers.copy()
+        if not np.all(with_depth):
+            # Markers without depth join if the depth pose already puts them where they are seen.
+            errors = self._marker_reprojection(T_camera_world)
+            image_markers |= ~with_depth & (errors <= p.max_reprojection_rms_px)
+            for k in np.flatnonzero(~with_depth & ~image_markers):
+                self.reject(k, f"{self.depth3d.reasons[k]}; reprojects {errors[k]:.1f} px off the depth markers' "
+                               "pose")
         z_observed = self.depth3d.corners_camera_m[..., 2]
         sigma_z = np.maximum(np.nan_to_num(self.depth3d.corner_depth_sigma_m, nan=1.0), p.depth_sigma_floor_m)
         # The balance of image and depth noise changes slowly: start from the last frame's, refine it once.
@@ -689,7 +707,7 @@ class _Solve:
         if refined is None:
             return horn
         T, noise = refined
-        estimate = self._gate(invert_transform(T), "fused", image_markers,
+        estimate = self._gate(_inverse(T), "fused", image_markers,
                               residual_rms_m=self._depth_rms(T, depth_markers))
         if not estimate:
             return horn
@@ -708,7 +726,7 @@ class _Solve:
         p = self.params
         if not np.all(np.isfinite(T_world_camera)):
             return _Failure(f"{method}: non-finite pose")
-        T_camera_world = invert_transform(T_world_camera)
+        T_camera_world = _inverse(T_world_camera)
         camera = _to_camera_from(T_camera_world, self.world[used])
         if np.any(camera[..., 2] < p.min_z_m):
             return _Failure(f"{method}: pose puts markers behind the camera")
@@ -785,7 +803,7 @@ def _gauss_newton(T_camera_world, X_world, uv, depth_rows, z_obs, K, sigma_px, s
         if not np.all(np.isfinite(H)):
             return None
         delta = -np.linalg.solve(H, J.T @ r)  # a singular H (degenerate geometry) raises LinAlgError
-        dR = matrix_from_rotvec(delta[:3])
+        dR = cv2.Rodrigues(delta[:3])[0]
         R, t = dR @ R, dR @ t + delta[3:]
         if np.abs(delta[:3]).max() < 1e-8 and np.abs(delta[3:]).max() < 1e-7:
             break
@@ -795,6 +813,15 @@ def _gauss_newton(T_camera_world, X_world, uv, depth_rows, z_obs, K, sigma_px, s
 
 
 # --- helpers ----------------------------------------------------------------------------------------
+
+
+def _inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform built here (no validation: ``shared.geometry.invert_transform`` checks its
+    input, which costs more than the inversion)."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
 
 
 def _rows_of(corners: MarkerCorners3D, rows: np.ndarray) -> MarkerCorners3D:

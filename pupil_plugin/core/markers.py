@@ -493,6 +493,9 @@ class TrackingParams:
     discovery_scale : float
         Tiles are scanned at this scale (≤ 1) and what they find is refined at full resolution: a marker new to
         the view needs to be found once, not measured.
+    discovery_every : int
+        Scan a tile on every n-th call only: the scan has a fixed cost that small tiles do not amortise. The whole
+        frame is covered every ``rows * cols * discovery_every`` frames (1.5 s at 30 FPS by default).
     memory_frames : int
         A marker not found is still looked for where it was last seen during this many frames.
     min_found_fraction : float
@@ -505,8 +508,9 @@ class TrackingParams:
     track_search_px: float = 5.0
     padding_px: float = 8.0
     padding_fraction: float = 0.5
-    discovery_grid: tuple[int, int] = (6, 3)
+    discovery_grid: tuple[int, int] = (5, 3)
     discovery_scale: float = 0.5
+    discovery_every: int = 3
     memory_frames: int = 15
     min_found_fraction: float = 0.3
     refine_corners: bool = True
@@ -522,6 +526,8 @@ class TrackingParams:
         object.__setattr__(self, "discovery_grid", grid)
         if not 0.2 <= self.discovery_scale <= 1.0:
             raise ValueError(f"discovery_scale must be in [0.2, 1], got {self.discovery_scale}")
+        if not isinstance(self.discovery_every, int) or self.discovery_every < 1:
+            raise ValueError(f"discovery_every must be a positive integer, got {self.discovery_every!r}")
         if not isinstance(self.memory_frames, int) or self.memory_frames < 0:
             raise ValueError(f"memory_frames must be a non-negative integer, got {self.memory_frames!r}")
         if not 0.0 <= self.min_found_fraction <= 1.0:
@@ -534,6 +540,7 @@ class _TrackState:
     corners_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))  # …where…
     age: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # …and how many frames ago
     tile: int = 0
+    calls: int = 0
 
 
 class TrackingMarkerDetector:
@@ -628,7 +635,8 @@ class TrackingMarkerDetector:
             corners = np.asarray(expected_corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
             keep = np.all(np.isfinite(corners), axis=(1, 2))
             ids, corners = ids[keep], corners[keep]
-        remembered = ~np.isin(self._state.ids, ids)
+        given = set(ids.tolist())
+        remembered = np.array([i not in given for i in self._state.ids.tolist()], dtype=bool)
         count = len(ids) + np.count_nonzero(remembered & (self._state.age == 0))
         return (np.concatenate([ids, self._state.ids[remembered]]),
                 np.concatenate([corners, self._state.corners_px[remembered]]), int(count))
@@ -660,7 +668,8 @@ class TrackingMarkerDetector:
 
     def _add_discoveries(self, image, ids, corners):
         rows, cols = self.params.discovery_grid
-        if rows == 0:
+        self._state.calls += 1
+        if rows == 0 or self._state.calls % self.params.discovery_every:
             return ids, corners
         height, width = image.shape[:2]
         tile = self._state.tile % (rows * cols)

@@ -16,6 +16,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "calibrate-blinks": ("pupil_plugin.calibrate_blinks_cli", "fit a per-user blink profile from a cued recording"),
     "simulate": ("pupil_plugin.simulate_cli", "generate a simulated Pupil recording with ground truth"),
     "install-plugin": ("pupil_plugin.install_plugin_cli", "install the Pupil Capture/Player plugin for Pupil's Python"),
+    "replay": ("pupil_plugin.replay_cli", "run the pipeline over a recording; write its outputs and a report"),
+    "demo": ("pupil_plugin.demo_cli", "simulated pick-and-place end to end: recording, daemon, arm, report"),
     "fit-depth": ("pupil_plugin.fit_depth_cli", "fit the depth correction polynomial from captures of a wall"),
 }
 

@@ -1,0 +1,98 @@
+"""``GoalPublisher`` against a real daemon process (SimArm) on a free loopback port: paced, re-stamped goals;
+what became of each (reached, refused); the arm states on the recording's clock; no daemon → a clear error."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import pytest
+
+from pupil_plugin.demo_cli import Daemon, daemon_config_text, free_loopback_port
+from pupil_plugin.goal_publisher import GoalPublisher, PublishError
+from pupil_plugin.replay_config import PublishSettings
+from robot_daemon.config import config_from_text
+from shared.messages import GoalMethod, GoalPose
+from shared.transport import TransportConfig
+
+T_START = 500.0  # recording start, Pupil time
+OLD_UNIX_NS = 1_600_000_000_000_000_000  # a recording's goals are old: the publisher must re-stamp them
+
+
+def settings(port: int, **changes) -> PublishSettings:
+    transport = replace(TransportConfig.defaults("tracker"), connect=(f"tcp/127.0.0.1:{port}",))
+    return PublishSettings(robot_id="demo", transport=transport, **{"connect_timeout_s": 15.0, **changes})
+
+
+def goal(sequence: int, position=(0.3, -0.35, 0.21), orientation=(0.7071067811865476, 0.0, 0.7071067811865476, 0.0)):
+    return GoalPose(sequence=sequence, t_unix_ns=OLD_UNIX_NS, position_m=position, orientation_wxyz=orientation,
+                    method=GoalMethod.CLOSEST_MARKER, target_id="group:box", quality=0.5, tracker_id="t1")
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("daemon")
+    port = free_loopback_port()
+    (folder / "daemon.toml").write_text(daemon_config_text(port, time_scale=5.0), encoding="utf-8")
+    process = Daemon(folder / "daemon.toml", folder / "daemon.log", port)
+    yield process
+    assert process.stop() == 0, process.log_tail()
+
+
+def test_the_demo_daemon_config_is_a_valid_daemon_config():
+    config = config_from_text(daemon_config_text(7788, time_scale=2.5))
+    assert config.robot.robot_id == "demo" and config.robot.backend == "sim"
+    assert config.zenoh.listen == ("tcp/127.0.0.1:7788",) and config.sim.time_scale == 2.5
+
+
+def test_a_free_port_is_bindable():
+    import socket
+
+    port = free_loopback_port()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))
+
+
+def test_goals_are_paced_restamped_and_followed_to_the_arm(daemon):
+    with GoalPublisher(settings(daemon.port), tracker_id="t1", t_start_pupil_s=T_START) as publisher:
+        started_ns = time.time_ns()
+        publisher.start_clock()
+        publisher.submit(goal(10), T_START + 0.5)  # due half a second after the start
+        publisher.submit(goal(11, position=(0.3, -0.35, 2.5)), T_START + 1.5)  # outside the workspace
+        publisher.submit(goal(11), T_START + 2.5)  # the same number again: a replay, refused
+        assert publisher.wait_until_settled(30.0), publisher.deliveries
+        reached, outside, repeated = publisher.deliveries
+    assert reached.sent and reached.reached and not reached.refusal
+    assert reached.t_sent_unix_ns - started_ns >= 0.45e9  # not before its paced time
+    assert reached.lateness_s < 0.5
+    assert abs(reached.reached_position_m[0] - 0.3) < 0.01 and reached.reach_time_s > 0
+    assert outside.refusal.startswith("workspace") and not outside.reached
+    assert repeated.refusal and not repeated.reached
+    # Arm states arrive throughout and map onto the recording's clock from the start.
+    assert len(publisher.arm_states) > 20
+    first = publisher.pupil_s_from_unix_ns(publisher.arm_states[0].t_unix_ns)
+    assert T_START - 1.0 < first < T_START + 1.0
+
+
+def test_speed_scales_the_pacing(daemon):
+    with GoalPublisher(settings(daemon.port, speed=4.0), tracker_id="t2", t_start_pupil_s=T_START) as publisher:
+        started_ns = time.time_ns()
+        publisher.start_clock()
+        publisher.submit(replace(goal(1), tracker_id="t2"), T_START + 2.0)  # due 0.5 s after the start
+        assert publisher.wait_until_settled(30.0)
+        (delivery,) = publisher.deliveries
+    assert delivery.reached
+    assert 0.45e9 <= delivery.t_sent_unix_ns - started_ns < 1.5e9
+
+
+def test_no_daemon_is_a_clear_error():
+    publisher = GoalPublisher(settings(free_loopback_port(), connect_timeout_s=1.0), tracker_id="t3",
+                              t_start_pupil_s=T_START)
+    with pytest.raises(PublishError, match="no ready daemon for robot 'demo'"):
+        publisher.open()
+
+
+def test_submit_refuses_what_is_not_a_goal():
+    publisher = GoalPublisher(settings(free_loopback_port()), tracker_id="t4", t_start_pupil_s=T_START)
+    with pytest.raises(ValueError, match="GoalPose"):
+        publisher.submit({"position_m": (0, 0, 0)}, T_START)

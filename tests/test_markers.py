@@ -94,7 +94,7 @@ def test_full_frame_detection_finds_every_marker_with_sub_pixel_corners():
     assert detections.full_frame
 
 
-def test_edge_refinement_removes_the_inward_bias_of_corner_subpix():
+def test_edge_refinement_removes_the_bias_of_corner_subpix():
     rng = np.random.default_rng(1)
     placements = layout(rng, 6, side=(22, 40))
     image = render((960, 540), placements, blur_px=0.7, noise=1.0, rng=rng)
@@ -108,7 +108,8 @@ def test_edge_refinement_removes_the_inward_bias_of_corner_subpix():
         outward = (corners - centres) / np.linalg.norm(corners - centres, axis=2, keepdims=True)
         return -np.mean(np.sum(errors * outward, axis=2))
 
-    assert inward(theirs) > 0.1  # OpenCV's sub-pixel corners sit inside the square
+    # OpenCV's sub-pixel corners are biased: inwards by 0.1 - 0.3 px in 5.x, outwards by about 1 px in 4.8.
+    assert abs(inward(theirs)) > 0.1
     assert abs(inward(ours)) < 0.05
     assert np.linalg.norm(ours, axis=2).mean() < 0.5 * np.linalg.norm(theirs, axis=2).mean()
 

@@ -143,9 +143,10 @@ def refine_corners(image: np.ndarray, corners_px, *, search_px: float = 2.5, sam
                    min_contrast: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel corners as intersections of the marker's four outer edges.
 
-    ``cv2.cornerSubPix`` (OpenCV's ``CORNER_REFINE_SUBPIX``) pulls the corner of a dark square inwards by 0.15 to
-    0.35 px on small, slightly blurred markers: a bias that makes every marker look smaller and further away. An
-    edge's half-way point between black and white does not move under symmetric blur, so we locate the outer edge
+    OpenCV's ``CORNER_REFINE_SUBPIX`` is biased on small, slightly blurred markers (measured: 0.15 to 0.35 px
+    inwards in OpenCV 5.x, about 1 px outwards in 4.8), which makes every marker look smaller or larger, nearer or
+    further. An edge's half-way point between black and white does not move under symmetric blur, so we locate the
+    outer edge
     of the black border at ``samples_per_side`` places per side (the half-intensity crossing along the edge
     normal, linearly interpolated), fit a line to each side and intersect neighbouring lines.
 

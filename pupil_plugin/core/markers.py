@@ -146,9 +146,8 @@ def refine_corners(image: np.ndarray, corners_px, *, search_px: float = 2.5, sam
     OpenCV's ``CORNER_REFINE_SUBPIX`` is biased on small, slightly blurred markers (measured: 0.15 to 0.35 px
     inwards in OpenCV 5.x, about 1 px outwards in 4.8), which makes every marker look smaller or larger, nearer or
     further. An edge's half-way point between black and white does not move under symmetric blur, so we locate the
-    outer edge
-    of the black border at ``samples_per_side`` places per side (the half-intensity crossing along the edge
-    normal, linearly interpolated), fit a line to each side and intersect neighbouring lines.
+    outer edge of the black border at ``samples_per_side`` places per side (the half-intensity crossing along the
+    edge normal, linearly interpolated), fit a line to each side and intersect neighbouring lines.
 
     Parameters
     ----------

@@ -3,16 +3,18 @@
 Run ``python -m benchmarks.bench_localization`` (speed and accuracy, a few minutes) or with ``--speed`` /
 ``--accuracy`` for one part; ``--frames N`` sets the sequence length (default 120 for speed, 100 for accuracy).
 
-Speed (``measure_speed``): a simulated head sways in front of the thesis table at 2 m (and, second scene, turns
-between targets); for every frame, in the same loop, the baseline is one ``ArucoDetector.detectMarkers`` call on the
-whole colour image (OpenCV's default parameters, the workspace dictionary) and ours is the whole localisation step,
-``HeadsetLocalizer.update(bgr, depth, t)``: detection, depth planes, the pose. Printed: median and p95 of both, the
-ratio of medians, and the recall: the share of the markers the full-frame call found that ours found too.
+Speed (``measure_speed``): a simulated head sways in front of the thesis table at 2 m (other scenes: it turns
+between targets; a noisier image); for every frame, in the same loop, the baseline is one
+``ArucoDetector.detectMarkers`` call on the whole colour image (OpenCV's default parameters, the workspace
+dictionary) and ours is the whole localisation step, ``HeadsetLocalizer.update(bgr, depth, t)``: detection, depth
+planes, the pose. Printed: median, p95 and mean of ours, median and p95 of the baseline, the ratio of medians
+(wall clock and CPU time), and the recall: the share of the markers the full-frame call found that ours found too.
 
 Accuracy (``measure_localization_accuracy``): the same scene with the thesis depth noise (Table 1 bias and spread,
 corrected by Eq. 4.1), ground-truth ``T_world_camera`` from the renderer; translation and rotation error of Horn,
-PnP and the fused estimate with all map markers and with the thesis' four (#3, #5, #8, #10), under three
-conditions: as rendered; a blurred, noisier image; and a colour calibration 0.5 % off in focal length.
+PnP and the fused estimate with all map markers, with the thesis' four (#3, #5, #8, #10), with two and with one
+(where depth helps the image most), under three conditions: as rendered; a blurred, noisier image; and a colour
+calibration 0.5 % off in focal length.
 """
 
 from __future__ import annotations
@@ -127,7 +129,8 @@ def measure_localization_accuracy(n: int = 100, resolution=(1920, 1080)) -> dict
     """Pose errors of Horn, fused and PnP against the simulator's ground truth; prints the table."""
     workspace = load_workspace(default_workspace_path())
     full = MarkerMap.from_workspace(workspace)
-    maps = {"all map markers": full, "#3 #5 #8 #10": _subset(full, THESIS_FOUR)}
+    maps = {"all map markers": full, "#3 #5 #8 #10": _subset(full, THESIS_FOUR), "#3 #10": _subset(full, (3, 10)),
+            "#9 only": _subset(full, (9,))}
     rendered = {
         "as rendered": _frames(resolution, n, seed=1),
         "blurred 1 px, noise 6": _frames(resolution, n, blur_sigma_px=1.0, image_noise_std=6.0, seed=2),

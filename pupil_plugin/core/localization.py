@@ -223,7 +223,9 @@ class LocalizationResult:
     detections : MarkerDetections
         Everything detected in the frame (map or not), for the stages that select markers.
     corners_camera_m : (N, 4, 3) float64
-        Depth corners of the detections, camera frame (NaN where there is none), row for row with ``detections``.
+        Depth corners of the detections, camera frame, row for row with ``detections``; NaN where depth failed,
+        for duplicated ids, for markers outside the map without ``other_marker_size_m``, and, with
+        ``method="pnp"``, for map markers (their depth is not measured).
     smoothed : bool
     """
 
@@ -286,6 +288,8 @@ class HeadsetLocalizer:
 
     def __init__(self, marker_map, intrinsics: CameraIntrinsics, params: LocalizerParams = LocalizerParams()):
         if not isinstance(marker_map, MarkerMap):
+            if not hasattr(marker_map, "static_corners_world"):
+                raise ValueError(f"marker_map must be a MarkerMap or a Workspace, got {type(marker_map).__name__}")
             marker_map = MarkerMap.from_workspace(marker_map)
         if not isinstance(intrinsics, CameraIntrinsics):
             raise ValueError(f"intrinsics must be CameraIntrinsics, got {type(intrinsics).__name__}")
@@ -298,7 +302,6 @@ class HeadsetLocalizer:
             detector_parameters=params.detector_parameters,
             params=params.tracking,
         )
-        self._zero_distortion = np.zeros(5)
         self._raw: list[_Pose] = []  # the last two raw poses, oldest first
         self._smoothed: _Pose | None = None
         self._noise: _Noise | None = None  # the fused refinement's current estimate of image and depth noise

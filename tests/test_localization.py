@@ -223,6 +223,8 @@ def test_time_must_not_run_backwards(frames):
 def test_constructor_checks_its_arguments():
     with pytest.raises(ValueError):
         HeadsetLocalizer(WORKSPACE, "intrinsics")
+    with pytest.raises(ValueError, match="MarkerMap or a Workspace"):
+        HeadsetLocalizer({1: np.zeros((4, 3))}, INTRINSICS)
     with pytest.raises(ValueError):
         LocalizerParams(method="magic")
     with pytest.raises(ValueError):

@@ -138,6 +138,9 @@ def score_streams(name: str, duration_s: float, openness, gaze, pupil, truth_bli
         "double_blinks_gated_detector": len(decisions),
         "commands_gated": len(accepted), "commands_ungated": len(ungated_commands),
         "refusals": dict(Counter(_reason_kind(d.reason) for d in decisions if not d.accepted).most_common(8)),
+        "target_shift_of_decisions": _quantiles([d.target_shift for d in decisions]),
+        "closure_ms_of_double_blinks": _quantiles([1e3 * min(d.double_blink.first.duration_s,
+                                                             d.double_blink.second.duration_s) for d in decisions]),
     }
     if len(commanded_onsets):
         starts = np.asarray(commanded_onsets, dtype=np.float64)
@@ -156,6 +159,13 @@ def score_streams(name: str, duration_s: float, openness, gaze, pupil, truth_bli
     return result
 
 
+def _quantiles(values) -> dict:
+    v = np.asarray([x for x in values if np.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return {}
+    return {f"p{q}": float(np.percentile(v, q)) for q in (0, 5, 50, 95, 100)}
+
+
 def _miss_reason(t_first_onset: float, decisions) -> str:
     for d in decisions:
         if abs(d.double_blink.first.onset_s - t_first_onset) < 0.1:
@@ -163,32 +173,52 @@ def _miss_reason(t_first_onset: float, decisions) -> str:
     return f"{t_first_onset:.2f} s: no double blink detected"
 
 
-def run_scenario(scenario: Scenario, *, seed: int, resolution: int = 192, noise: GazeNoise = GazeNoise()) -> dict:
-    """Simulate the scenario's eye side chunk by chunk (every eye frame rendered) and score it."""
+def simulate_and_score(name: str, *, t_start_s: float, duration_s: float, head, fixations, blinks, commanded_onsets,
+                       noise: GazeNoise, seed: int, eye_id: int = 0, fps: float = EYE_FPS,
+                       resolution: int = 192) -> dict:
+    """Simulate the eye side chunk by chunk (every eye frame rendered, as the recorder does) and score it."""
     rng = np.random.default_rng(seed)
-    camera = EyeCamera(0, resolution=resolution, seed=seed)
+    camera = EyeCamera(eye_id, resolution=resolution, seed=seed)
     world = d435().color
-    head = StaticHead(default_head_pose(2.0))
-    meter = EyeOpenness(OpennessParams(), eye_id=0)  # one meter across chunks: the stream is continuous
+    meter = EyeOpenness(OpennessParams(), eye_id=eye_id)  # one meter across chunks: the stream is continuous
     openness, gaze, pupil = [], [], []
     frames_done, started = 0, time.perf_counter()
-    for c0 in np.arange(0.0, scenario.duration_s, _CHUNK_S):
-        c1 = min(c0 + _CHUNK_S, scenario.duration_s)
-        t = np.arange(np.ceil(c0 * EYE_FPS), np.ceil(c1 * EYE_FPS)) / EYE_FPS
-        trace = gaze_trace(t, head.T_world_camera(t), scenario.fixations, eye_center_camera_m=camera.eye_center_camera_m,
+    for c0 in np.arange(t_start_s, t_start_s + duration_s, _CHUNK_S):
+        c1 = min(c0 + _CHUNK_S, t_start_s + duration_s)
+        t = np.arange(np.ceil(c0 * fps), np.ceil(c1 * fps)) / fps
+        trace = gaze_trace(t, head.T_world_camera(t), fixations, eye_center_camera_m=camera.eye_center_camera_m,
                            noise=noise, rng=rng)
-        closure = closure_at(t, scenario.blinks)
+        closure = closure_at(t, blinks)
         observed = observe_pupil(camera, trace, closure, noise=noise, rng=rng)
         datums_2d, datums_3d = pupil_datums(camera, observed, t)
         frames = ((t[i], camera.render(observed.projection, closure, i, noise_index=frames_done + i))
                   for i in range(len(t)))
-        openness += [s for s in openness_from_eye_frames(frames, datums_2d, eye_id=0, meter=meter) if s]
+        openness += [s for s in openness_from_eye_frames(frames, datums_2d, eye_id=eye_id, meter=meter) if s]
         gaze += [g for g in map(gaze_sample_from_pupil, gaze_datums(camera, datums_3d, world)) if g]
         pupil += [p for p in map(pupil_sample_from_pupil, datums_2d) if p]
         frames_done += len(t)
-    onsets = [pair[0].t_half_closed_s for pair in scenario.commanded]
-    return score_streams(scenario.name, scenario.duration_s, openness, gaze, pupil, closure_intervals(scenario.blinks),
-                         onsets, eye_frames=frames_done, seconds_to_run=time.perf_counter() - started)
+    return score_streams(name, duration_s, openness, gaze, pupil, closure_intervals(blinks), commanded_onsets,
+                         eye_frames=frames_done, seconds_to_run=time.perf_counter() - started)
+
+
+def run_scenario(scenario: Scenario, *, seed: int, noise: GazeNoise = GazeNoise()) -> dict:
+    """One of this benchmark's own scenarios (a still head 2 m from the table)."""
+    return simulate_and_score(scenario.name, t_start_s=0.0, duration_s=scenario.duration_s,
+                              head=StaticHead(default_head_pose(2.0)), fixations=scenario.fixations,
+                              blinks=scenario.blinks, commanded_onsets=[p[0].t_half_closed_s for p in scenario.commanded],
+                              noise=noise, seed=seed)
+
+
+def run_simulator_scenario(name: str, *, seed: int = 0, duration_s: float | None = None) -> dict:
+    """One of the simulator's named scenarios (``build_scenario``: its head path, fixations, blinks, gaze noise)."""
+    from pupil_plugin.simulator.scenarios import build_scenario
+
+    s = build_scenario(name, seed=seed, duration_s=duration_s)
+    onsets = [c.blinks[0].t_half_closed_s for c in s.commands if c.action == "double_blink"]
+    return simulate_and_score(f"{name} (simulator scenario, seed {seed})", t_start_s=s.t_start_s,
+                              duration_s=s.duration_s, head=s.head, fixations=s.fixations, blinks=s.blinks,
+                              commanded_onsets=onsets, noise=s.gaze_noise, seed=seed + 1000, eye_id=s.eye_id,
+                              fps=s.eye_fps, resolution=s.eye_resolution)
 
 
 def evaluate_recording(rec_dir, *, profile: BlinkProfile = BlinkProfile(), quiet: bool = True) -> dict:
@@ -255,10 +285,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--commands", type=int, default=70)
     parser.add_argument("--fixation-mean-s", type=float, default=0.4)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scenario", action="append", default=[], metavar="NAME",
+                        help="run the simulator's named scenario instead (repeatable; e.g. natural-blinking)")
     parser.add_argument("--recording", action="append", default=[], metavar="DIR",
                         help="score this simulated recording instead (repeatable)")
     parser.add_argument("--profile", metavar="FILE", help="blink profile for --recording (default: thesis defaults)")
     args = parser.parse_args(argv)
+    if args.scenario:
+        results = []
+        for name in args.scenario:
+            results.append(run_simulator_scenario(name, seed=args.seed))
+            _print(results[-1])
+        return {"eye_events": results}
     if args.recording:
         profile = load_blink_profile(args.profile) if args.profile else BlinkProfile()
         results = []

@@ -65,7 +65,7 @@ def test_a_deliberate_double_blink_is_a_command():
     np.testing.assert_allclose(d.target_norm_pos, (0.3, 0.7), atol=0.003)
     p = GateParams()
     assert d.t_pupil_s == pytest.approx(SECOND.offset_s + p.post_lag_s + p.post_window_s)
-    assert d.dispersion_before < 0.01 and d.dispersion_after < 0.01
+    assert d.dispersion_before < 0.01 and d.dispersion_after < 0.01 and d.target_shift < 0.005
 
 
 def test_no_decision_before_both_streams_pass_the_post_window():
@@ -92,9 +92,9 @@ def test_gaze_wandering_before_the_first_blink_is_refused():
 
 def test_looking_elsewhere_after_the_blinks_is_refused():
     rng = np.random.default_rng(3)
-    target = lambda t: (0.3, 0.3) if t < 2.3 else (0.36, 0.3)  # fixated both sides, 0.06 apart
+    target = lambda t: (0.3, 0.3) if t < 2.3 else (0.4, 0.3)  # fixated both sides, 0.1 apart
     d = replay(CommandGate(), gaze(0.0, 4.0, target, rng=rng), events_for(FIRST, SECOND))[0]
-    assert not d and "moved" in d.reason
+    assert not d and "moved" in d.reason and d.target_shift == pytest.approx(0.1, abs=0.005)
 
 
 def test_unsteady_gaze_after_is_refused():

@@ -53,7 +53,7 @@ class GateParams:
     post_lag_s: float = 0.1
     post_window_s: float = 0.4
     dispersion_threshold: float = 0.07
-    max_target_shift: float = 0.05
+    max_target_shift: float = 0.08
     min_confidence: float = 0.6
     min_confident_fraction: float = 0.6
     decision_timeout_s: float = 1.0
@@ -82,7 +82,8 @@ class CommandDecision:
     """What the gate made of one double blink. Truthy when it is a command.
 
     ``target_norm_pos`` is the weighted gaze centroid before the first blink (NaN when unknown);
-    ``dispersion_before`` / ``dispersion_after`` the Eq. 4.4 dispersions of the two windows (NaN when not computed).
+    ``dispersion_before`` / ``dispersion_after`` the Eq. 4.4 dispersions of the two windows and ``target_shift``
+    the distance between their centroids (normalised units; NaN when not computed).
     """
 
     accepted: bool
@@ -92,6 +93,7 @@ class CommandDecision:
     target_norm_pos: tuple[float, float] = (math.nan, math.nan)
     dispersion_before: float = math.nan
     dispersion_after: float = math.nan
+    target_shift: float = math.nan
 
     def __bool__(self) -> bool:
         return self.accepted
@@ -262,7 +264,9 @@ class CommandGate:
             return refuse(after.reason, before, after)
         shift = float(np.linalg.norm(after.centroid - before.centroid))
         if shift > p.max_target_shift:
-            return refuse(f"gaze moved {shift:.3f} across the blinks (> {p.max_target_shift:.3f})", before, after)
+            return CommandDecision(False, f"gaze moved {shift:.3f} across the blinks (> {p.max_target_shift:.3f})",
+                                   t, db, dispersion_before=before.dispersion, dispersion_after=after.dispersion,
+                                   target_shift=shift)
         self._last_command_s = db.t_pupil_s
         return CommandDecision(True, "accepted", t, db, tuple(float(c) for c in before.centroid),
-                               before.dispersion, after.dispersion)
+                               before.dispersion, after.dispersion, shift)

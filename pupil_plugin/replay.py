@@ -215,6 +215,7 @@ class ReplayInputs:
     pupil_datums: dict = field(default_factory=dict)  #: eye id → list of pupil datums
     openness_params: OpennessParams = field(default_factory=OpennessParams)
     max_depth_offset_s: float = 0.02
+    prefetch: bool = True  #: decode on background threads (False: everything on the caller's thread)
     notes: list[str] = field(default_factory=list)
     timer: StageTimes = field(default_factory=StageTimes)
     _closers: list = field(default_factory=list)
@@ -226,15 +227,18 @@ class ReplayInputs:
     def events(self) -> Iterator[tuple[float, int, object]]:
         """``(t_pupil_s, kind, item)`` in time order: ``WORLD`` → WorldFrame, ``OPENNESS`` → OpennessSample,
         ``GAZE`` → gaze datum (dict)."""
+        def ahead(make_iterator, size):
+            return _prefetched(make_iterator, size) if self.prefetch else make_iterator()
+
         streams = []
         if self.world is not None:
-            streams.append(_prefetched(self._world_events, _PREFETCH_FRAMES))
+            streams.append(ahead(self._world_events, _PREFETCH_FRAMES))
         if self.gaze is not None:
             streams.append(self._gaze_events())
         if self.openness_recorded is not None:
             streams.append(self._recorded_openness_events())
         for eye_id in sorted(self.eye_videos):
-            streams.append(_prefetched(lambda e=eye_id: self._openness_events(e), 64))
+            streams.append(ahead(lambda e=eye_id: self._openness_events(e), 64))
         counter = iter(range(1 << 62))
         # heapq.merge compares tuples: (time, kind, sequence) is unique, so items are never compared.
         keyed = ((((t, kind, next(counter)), item) for t, kind, item in stream) for stream in streams)
@@ -345,7 +349,7 @@ def _time_order(timestamps) -> np.ndarray:
 
 
 def open_inputs(recording, *, openness: str = "auto", openness_params: OpennessParams = OpennessParams(),
-                max_depth_offset_s: float = 0.02) -> ReplayInputs:
+                max_depth_offset_s: float = 0.02, prefetch: bool = True) -> ReplayInputs:
     """Open what the pipeline can use from ``recording`` (a path or :class:`PupilRecording`).
 
     Parameters
@@ -356,6 +360,8 @@ def open_inputs(recording, *, openness: str = "auto", openness_params: OpennessP
         For computing openness from eye video (the blink profile's).
     max_depth_offset_s : float
         A world frame takes the nearest depth frame only if it is at most this far away in time.
+    prefetch : bool
+        Decode video and depth on background threads, a few frames ahead (the result is the same either way).
 
     Raises
     ------
@@ -363,7 +369,8 @@ def open_inputs(recording, *, openness: str = "auto", openness_params: OpennessP
         ``recording`` is not a recording folder.
     """
     rec = recording if isinstance(recording, PupilRecording) else PupilRecording(recording)
-    inputs = ReplayInputs(rec, openness_params=openness_params, max_depth_offset_s=float(max_depth_offset_s))
+    inputs = ReplayInputs(rec, openness_params=openness_params, max_depth_offset_s=float(max_depth_offset_s),
+                          prefetch=bool(prefetch))
     for problem in rec.problems:
         if problem.file.split(".")[0].split("_timestamps")[0] in ("world", "gaze", "pupil", "depth", "eye0", "eye1"):
             inputs.note(str(problem))
@@ -566,7 +573,7 @@ def feed(pipeline: Pipeline, events, *, on_output: Callable[[float | None, Pipel
 
 
 def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose], None] | None = None,
-               progress: Callable[[float, float], None] | None = None) -> ReplayResult:
+               progress: Callable[[float, float], None] | None = None, prefetch: bool = True) -> ReplayResult:
     """Replay ``recording`` (path or :class:`PupilRecording`) through a fresh pipeline.
 
     Parameters
@@ -576,6 +583,8 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
         Called with every goal as soon as the pipeline decides it (e.g. ``GoalPublisher.submit``).
     progress : callable(done_s, total_s), optional
         Called after every world frame with the recording time replayed so far.
+    prefetch : bool
+        Decode on background threads (see :func:`open_inputs`).
 
     Raises
     ------
@@ -583,7 +592,8 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
         ``recording`` is not a recording folder. Everything else a recording can lack is a note in the result.
     """
     started = time.perf_counter()
-    inputs = open_inputs(recording, openness=config.openness, openness_params=config.pipeline.profile.openness)
+    inputs = open_inputs(recording, openness=config.openness, openness_params=config.pipeline.profile.openness,
+                         prefetch=prefetch)
     rec = inputs.recording
     info = rec.info
     pipeline = Pipeline(config.pipeline, tracker_id=config.tracker_id, unix_minus_pupil_s=info.unix_minus_pupil_s)

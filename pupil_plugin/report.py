@@ -401,7 +401,8 @@ def draw_eye_events(path, result, *, ground_truth: dict | None = None, title: st
     top.set_ylim(-0.05, 1.2)
     top.set_ylabel("openness (0 closed, 1 open)")
     top.set_title("eye openness: grey = true blinks, black bars = detected closure, red = double blink", fontsize=11)
-    top.legend(loc="lower left", fontsize=9)
+    if len(t):
+        top.legend(loc="lower left", fontsize=9)
     bottom.set_ylabel("dispersion (normalised)")
     bottom.set_xlabel("time since recording start (s)")
     bottom.set_title("fixation detector: green = fixation", fontsize=11)

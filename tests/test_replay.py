@@ -153,6 +153,12 @@ def _plugin_like(recording, events, rng):
     return tuple(goals), tuple(poses), tuple(statuses)
 
 
+def test_decoding_on_threads_changes_nothing(recording, replayed):
+    inline = run_replay(recording, gaze_config(), prefetch=False)
+    assert inline.goals == replayed.goals and inline.headset_poses == replayed.headset_poses
+    assert inline.eye_statuses == replayed.eye_statuses and inline.openness == replayed.openness
+
+
 def test_the_same_goals_whatever_the_batching(recording, replayed):
     events = _events(recording)
     assert [e[0] for e in events] == sorted(e[0] for e in events)

@@ -1,0 +1,57 @@
+"""``gaze-robot replay REC``: outputs and report on disk, exit codes for unusable input and a missing daemon."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pupil_plugin.cli import main
+from pupil_plugin.demo_cli import free_loopback_port
+from pupil_plugin.replay_cli import EXIT_BAD_INPUT, EXIT_OK, EXIT_PUBLISH_FAILED
+from test_replay import simulate
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    return simulate(tmp_path_factory.mktemp("rec") / "gaze")
+
+
+def test_replay_writes_outputs_and_a_report(recording, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["replay", str(recording), "--out", str(out), "--mode", "gaze_intersection", "--quiet"]) == EXIT_OK
+    printed = capsys.readouterr().out
+    assert "x real time" in printed and "goal " in printed and "(gaze_intersection)" in printed
+    assert (out / "gazerobot_goal.pldata").is_file() and (out / "gazerobot_headset_pose.csv").is_file()
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert report["goal_accuracy"]["matched"] == 1  # the recording's ground truth was found and used
+    assert (out / "report" / "timeline.png").is_file()
+
+
+def test_the_default_out_folder_is_named_after_the_recording(recording, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["replay", str(recording), "--quiet", "--no-report"]) == EXIT_OK
+    assert (tmp_path / "gaze-replay" / "replay_summary.json").is_file()
+    assert not (tmp_path / "gaze-replay" / "report").exists()
+
+
+def test_unusable_input_exits_2(recording, tmp_path, capsys):
+    assert main(["replay", str(tmp_path / "nothing"), "--out", str(tmp_path / "o1")]) == EXIT_BAD_INPUT
+    assert "does not exist" in capsys.readouterr().err
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "file").write_text("x")
+    assert main(["replay", str(recording), "--out", str(tmp_path / "used")]) == EXIT_BAD_INPUT
+    assert "not an empty folder" in capsys.readouterr().err
+    config = tmp_path / "bad.toml"
+    config.write_text("[stability]\nwindow = 2\n")
+    assert main(["replay", str(recording), "--config", str(config), "--out", str(tmp_path / "o2")]) == EXIT_BAD_INPUT
+    assert "'window'" in capsys.readouterr().err
+
+
+def test_publish_without_a_daemon_exits_1(recording, tmp_path, capsys):
+    config = tmp_path / "replay.toml"
+    config.write_text(f'[publish]\nconnect_timeout_s = 1.0\n[zenoh]\nconnect = ["tcp/127.0.0.1:{free_loopback_port()}"]\n')
+    code = main(["replay", str(recording), "--config", str(config), "--publish", "--out", str(tmp_path / "o"),
+                 "--quiet"])
+    assert code == EXIT_PUBLISH_FAILED
+    assert "no ready daemon for robot 'arm1'" in capsys.readouterr().err

@@ -57,7 +57,7 @@ class DemoScenario:
 #: The two thesis demonstrations (§6.1, §6.2). Pick-and-place is cut after its second command has been reached
 #: (the rest of the thesis's 60 s is looking around), which keeps the demo under two minutes on two cores. The
 #: simulated scene's third gaze-intersection location (the side wall, tool z pointing back at the robot 0.7 m out)
-#: is outside the Jaco²'s dexterous workspace: the arm stalls on the way and says so (docs/demo.md).
+#: is at the edge of the Jaco²'s workspace: the simulated arm stops short on the way and says why (docs/demo.md).
 SCENARIOS = {
     "pick-and-place": DemoScenario("pick-and-place", "closest_marker", 45.0, "demo-pick-and-place"),
     "gaze-intersection": DemoScenario("gaze-intersection", "gaze_intersection", None, "demo-gaze-intersection",
@@ -219,13 +219,13 @@ def run_scenario(scenario: DemoScenario, recording_path: Path, out: Path, daemon
     from pupil_plugin.goal_publisher import GoalPublisher
     from pupil_plugin.recording import PupilRecording
     from pupil_plugin.replay import write_outputs
-    from pupil_plugin.replay_cli import load_config, read_truth, replay
-    from pupil_plugin.replay_config import PublishSettings
+    from pupil_plugin.replay_cli import read_truth, replay
+    from pupil_plugin.replay_config import PublishSettings, ReplayConfig
     from pupil_plugin.report import ArmTrack, arm_accuracy, goal_accuracy, write_report
     from shared.transport import TransportConfig
 
     recording = PupilRecording(recording_path)
-    config = load_config(argparse.Namespace(config=None, mode=scenario.mode, openness=None))
+    config = ReplayConfig.defaults(mode=scenario.mode)
     transport = replace(TransportConfig.defaults("tracker"), connect=(f"tcp/127.0.0.1:{daemon.port}",))
     config = replace(config, tracker_id=scenario.tracker_id,
                      publish=PublishSettings(robot_id=ROBOT_ID, connect_timeout_s=5.0, transport=transport))

@@ -96,3 +96,19 @@ def test_submit_refuses_what_is_not_a_goal():
     publisher = GoalPublisher(settings(free_loopback_port()), tracker_id="t4", t_start_pupil_s=T_START)
     with pytest.raises(ValueError, match="GoalPose"):
         publisher.submit({"position_m": (0, 0, 0)}, T_START)
+
+
+def test_replay_publish_sends_the_recordings_goal_to_the_arm(daemon, tmp_path, capsys):
+    from pupil_plugin.cli import main
+    from test_replay import simulate
+
+    rec = simulate(tmp_path / "gaze")
+    config = tmp_path / "replay.toml"
+    config.write_text(f'[pipeline]\nmode = "gaze_intersection"\ntracker_id = "cli"\n[publish]\nrobot_id = "demo"\n'
+                      f'speed = 2.0\n[zenoh]\nconnect = ["tcp/127.0.0.1:{daemon.port}"]\n')
+    code = main(["replay", str(rec), "--config", str(config), "--publish", "--out", str(tmp_path / "out"), "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "(gaze): reached by the arm" in out
+    tables = (tmp_path / "out" / "report" / "report.json").read_text()
+    assert '"reached": true' in tables

@@ -7,15 +7,14 @@ path: ``openness_from_eye_frames`` (shade on the frame with Pupil's 2D centre) �
 go through ``gaze_sample_from_pupil``. Pupil's blink detector gets the same 2D datums, one batch per world frame
 (30 Hz) as in Capture. Ground truth: the simulator's closure intervals (lid past half closure).
 
-Scenarios (until the simulator's recorded scenarios exist, built here from the same parts):
+By default it runs the simulator's own scenarios (``pupil_plugin.simulator.scenarios.build_scenario``: their head
+paths, fixations, blinks and gaze noise; the eye side simulated here with the recorder's own parts, minus the video
+compression) — ``marker-selection`` (70 commanded double blinks), ``pick-and-place`` (2) and ``natural-blinking``
+(30 minutes, no command: every command is a false command) — plus a stress stream of this benchmark's own,
+``natural-long-fixations``: natural blinking while the gaze rests on table points for long, still fixations
+(gamma, mean 2.5 s), the hard case for the gate.
 
-- ``natural``: ``--natural-minutes`` (30) of looking around a table (fixations ~ gamma, mean ``--fixation-mean-s``)
-  with natural blinking only (Poisson, 17/min, 15 % close pairs): every command is a false command;
-- ``natural-long-fixations``: the same with long, still fixations (mean 2.5 s) — the hard case for the gate;
-- ``commanded``: ``--commands`` (70, as thesis Figure 30) attempts of fixate a target 1.2–2 s, double blink,
-  keep looking 0.8–1.2 s, natural blinking in between.
-
-    python -m benchmarks.bench_eye_events [--natural-minutes 30] [--commands 70] [--seed 0]
+    python -m benchmarks.bench_eye_events [--scenario NAME ...] [--long-fixation-minutes 10] [--seed 0]
 
 With ``--recording DIR`` (repeatable) it reads simulated recordings instead (``gaze-robot simulate``): the eye video
 through ``PupilRecording``, the recorded ``pupil`` and ``gaze`` datums, and the ground truth in
@@ -44,8 +43,7 @@ from pupil_plugin.core.eye_events import (EyeEventDetector, gaze_sample_from_pup
                                           pupil_sample_from_pupil)
 from pupil_plugin.core.eye_openness import EyeOpenness, OpennessParams
 from pupil_plugin.core.pupil_blink_baseline import PupilBlinkBaseline, merge_blink_events
-from pupil_plugin.simulator.blinks import (Blink as SimBlink, closure_at, closure_intervals, commanded_double_blink,
-                                           merge_schedules, natural_blinks)
+from pupil_plugin.simulator.blinks import Blink as SimBlink, closure_at, closure_intervals, natural_blinks
 from pupil_plugin.simulator.eye_camera import EyeCamera
 from pupil_plugin.simulator.gaze import Fixation, GazeNoise, gaze_datums, gaze_trace, observe_pupil, pupil_datums
 from pupil_plugin.simulator.head_motion import TABLE_CENTER_M, StaticHead, default_head_pose
@@ -72,26 +70,13 @@ def _table_point(rng: np.random.Generator) -> np.ndarray:
 
 def natural_scenario(duration_s: float, rng: np.random.Generator, *, mean_fixation_s: float,
                      name: str = "natural") -> Scenario:
+    """Natural blinking only, the gaze on random table points with gamma-distributed fixation lengths."""
     fixations, t = [], 0.0
     while t < duration_s:
         length = max(0.08, rng.gamma(3.0, mean_fixation_s / 3.0))
         fixations.append(Fixation(t, t + length, _table_point(rng), f"p{len(fixations)}"))
         t += length
     return Scenario(name, duration_s, natural_blinks(0.5, duration_s - 0.5, rng=rng), fixations, [])
-
-
-def commanded_scenario(n_commands: int, rng: np.random.Generator) -> Scenario:
-    fixations, commanded, t = [], [], 0.0
-    for k in range(n_commands):
-        first_onset = t + rng.uniform(1.2, 2.0)
-        pair = commanded_double_blink(first_onset, rng=rng, group=k)
-        end = pair[1].t_end_s + rng.uniform(0.8, 1.2)
-        fixations.append(Fixation(t, end, _table_point(rng), f"target{k}"))
-        commanded.append((pair[0], pair[1]))
-        t = end
-    natural = natural_blinks(0.5, t, rng=rng, first_group=n_commands)
-    blinks = merge_schedules([b for pair in commanded for b in pair], natural)
-    return Scenario("commanded", t + 0.5, blinks, fixations, commanded)
 
 
 def _batches(items, t0: float, t1: float):
@@ -242,7 +227,12 @@ def evaluate_recording(rec_dir, *, profile: BlinkProfile = BlinkProfile(), quiet
     frames = ((t, image) for _, t, image in tqdm(video.frames(), total=len(video), disable=quiet, unit="frame"))
     openness = [s for s in openness_from_eye_frames(frames, datums_2d, eye_id=eye_id, params=profile.openness) if s]
     blinks = np.array([(b["t_half_closed_s"], b["t_half_open_s"]) for b in truth["blinks"]]).reshape(-1, 2)
-    onsets = [c["blinks"][0]["t_half_closed_s"] for c in truth["commands"] if c["action"] == "double_blink"]
+    # Commanded double blinks by their ground-truth kind: blink-calibration cues them without a command.
+    firsts: dict[int, float] = {}
+    for b in truth["blinks"]:
+        if b["kind"] == "commanded_double":
+            firsts[b["group"]] = min(firsts.get(b["group"], np.inf), b["t_half_closed_s"])
+    onsets = sorted(firsts.values())
     scenario = truth["scenario"]
     return score_streams(f"{scenario['name']} (recording {recording.path.name})", float(scenario["duration_s"]),
                          openness, gaze, pupil, blinks, onsets, profile=profile, eye_frames=len(video),
@@ -280,39 +270,30 @@ def _print(result: dict) -> None:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="bench_eye_events", description=__doc__.split("\n")[0])
-    parser.add_argument("--natural-minutes", type=float, default=30.0)
-    parser.add_argument("--long-fixation-minutes", type=float, default=10.0)
-    parser.add_argument("--commands", type=int, default=70)
-    parser.add_argument("--fixation-mean-s", type=float, default=0.4)
-    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenario", action="append", default=[], metavar="NAME",
-                        help="run the simulator's named scenario instead (repeatable; e.g. natural-blinking)")
+                        help="the simulator's scenario(s) to run (default: marker-selection, pick-and-place, "
+                             "natural-blinking)")
+    parser.add_argument("--long-fixation-minutes", type=float, default=10.0,
+                        help="length of the natural-long-fixations stress stream (0: skip)")
+    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--recording", action="append", default=[], metavar="DIR",
                         help="score this simulated recording instead (repeatable)")
     parser.add_argument("--profile", metavar="FILE", help="blink profile for --recording (default: thesis defaults)")
     args = parser.parse_args(argv)
-    if args.scenario:
-        results = []
-        for name in args.scenario:
-            results.append(run_simulator_scenario(name, seed=args.seed))
-            _print(results[-1])
-        return {"eye_events": results}
+    results = []
     if args.recording:
         profile = load_blink_profile(args.profile) if args.profile else BlinkProfile()
-        results = []
         for rec_dir in args.recording:
             results.append(evaluate_recording(rec_dir, profile=profile))
             _print(results[-1])
         return {"eye_events": results}
-    rng = np.random.default_rng(args.seed)
-    scenarios = [commanded_scenario(args.commands, rng),
-                 natural_scenario(args.natural_minutes * 60.0, rng, mean_fixation_s=args.fixation_mean_s)]
-    if args.long_fixation_minutes > 0:
-        scenarios.append(natural_scenario(args.long_fixation_minutes * 60.0, rng, mean_fixation_s=2.5,
-                                          name="natural-long-fixations"))
-    results = []
-    for k, scenario in enumerate(scenarios):
-        results.append(run_scenario(scenario, seed=args.seed + 1 + k))
+    for name in args.scenario or ["marker-selection", "pick-and-place", "natural-blinking"]:
+        results.append(run_simulator_scenario(name, seed=args.seed))
+        _print(results[-1])
+    if args.long_fixation_minutes > 0 and not args.scenario:
+        stress = natural_scenario(args.long_fixation_minutes * 60.0, np.random.default_rng(args.seed),
+                                  mean_fixation_s=2.5, name="natural-long-fixations")
+        results.append(run_scenario(stress, seed=args.seed + 1))
         _print(results[-1])
     return {"eye_events": results}
 

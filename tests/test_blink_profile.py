@@ -115,6 +115,9 @@ def test_fit_recovers_a_threshold_and_timing_that_detect_every_cued_response():
     durations = [r.blinks[i].duration_s for r in fit.cue_results for i in range(len(r.blinks))]
     assert p.blink.minimum_blink_duration_s < min(durations) and max(durations) < p.blink.maximum_blink_duration_s
     assert 0.03 <= p.gate.min_closure_s < min(durations)
+    # the duration window only widens: natural blinks, shorter than deliberate ones, stay blinks
+    assert p.blink.minimum_blink_duration_s <= BlinkParams().minimum_blink_duration_s
+    assert p.blink.maximum_blink_duration_s >= BlinkParams().maximum_blink_duration_s
     gaps = [r.blinks[1].onset_s - r.blinks[0].offset_s for r in fit.cue_results if len(r.blinks) == 2]
     assert p.blink.minimum_double_blink_wait_s < min(gaps) and max(gaps) < p.blink.maximum_double_blink_wait_s
     # the fitted profile finds every cued double blink

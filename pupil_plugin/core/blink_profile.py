@@ -188,6 +188,7 @@ def cues_from_notifications(notifications: Iterable[Mapping], *, subject: str = 
 _SEARCH_BLINK = BlinkParams(minimum_blink_duration_s=0.02, maximum_blink_duration_s=1.0,
                             minimum_double_blink_wait_s=0.0, maximum_double_blink_wait_s=1.5)
 _RESPONSE_GAP_S = 0.6  # blinks closer than this (offset to next onset) belong to one response
+_PLATEAU_FRACTION = 0.25
 
 
 @dataclass(frozen=True)
@@ -258,12 +259,12 @@ def fit_blink_profile(samples: Sequence[OpennessSample], cues: Sequence[Cue], *,
     The threshold is searched on a grid between the open-eye closure level and the smallest cue-response peak:
     each candidate is scored by how many cues were answered in ``response_window_s`` after the cue by a group of
     exactly the asked number of blinks (1 or 2; blinks less than 0.6 s apart form a group, and a natural blink
-    before the answer is passed over), and the middle of the widest best-scoring run of thresholds wins (the
-    largest margin on both sides). The timing windows are then set around the durations and gaps the user
-    produced on the correctly answered cues, with margins: ``[0.5·min, 1.3·max + 30 ms]`` for durations and
-    ``[0.5·min, 1.3·max + 50 ms]`` for the wait between the two blinks of a double blink (kept from ``base``
-    when there are fewer than 3 answered double cues), and the command gate's ``min_closure_s`` to 0.75 × the
-    10th percentile of the user's cued closures (within 30–200 ms). Other parameters come from ``base``.
+    before the answer is passed over). The threshold is taken a quarter into the widest best-scoring run of
+    thresholds, on the open-eye side. Then, from the correctly answered cues: the blink duration window widens
+    (never narrows: natural blinks are blinks too) to ``[0.5·min, 1.3·max + 30 ms]`` of the user's closures; the
+    wait between the two blinks of a double blink becomes ``[0.5·min, 1.3·max + 50 ms]`` of the user's gaps (kept
+    from ``base`` when fewer than 3 double cues were answered); the command gate's ``min_closure_s`` becomes 0.75 ×
+    the 10th percentile of the user's closures (within 30–200 ms). Other parameters come from ``base``.
 
     Parameters
     ----------
@@ -312,13 +313,18 @@ def fit_blink_profile(samples: Sequence[OpennessSample], cues: Sequence[Cue], *,
             runs.append((start, i - 1))
             start = None
     first, last = max(runs, key=lambda r: r[1] - r[0])
-    threshold = float(0.5 * (thresholds[first] + thresholds[last]))
+    # A quarter into the plateau, on the open-eye side: the crossing comes soon after the lid reaches the pupil
+    # (better timing) and short natural blinks still cross, with room left above the open-eye noise.
+    threshold = float(thresholds[first] + _PLATEAU_FRACTION * (thresholds[last] - thresholds[first]))
     results = _responses(windows, cues, threshold, base.openness, response_window_s)
     correct = [r for r in results if r.correct]
     durations = np.array([b.duration_s for r in correct for b in r.blinks])
     gaps = np.array([r.blinks[1].onset_s - r.blinks[0].offset_s for r in correct if len(r.blinks) == 2])
-    blink = replace(base.blink, minimum_blink_duration_s=max(0.02, 0.5 * durations.min()),
-                    maximum_blink_duration_s=1.3 * durations.max() + 0.03)
+    # "Is it a blink" is physiology (natural blinks are shorter than deliberate ones): the duration window only
+    # widens to take in this user's cued blinks. "Is it deliberate" is the gate's min_closure_s, below.
+    blink = replace(base.blink,
+                    minimum_blink_duration_s=min(base.blink.minimum_blink_duration_s, 0.5 * durations.min()),
+                    maximum_blink_duration_s=max(base.blink.maximum_blink_duration_s, 1.3 * durations.max() + 0.03))
     reason = ""
     if len(gaps) >= 3:
         blink = replace(blink, minimum_double_blink_wait_s=0.5 * gaps.min(),

@@ -177,3 +177,38 @@ def test_openness_from_recorded_frames_matches_datums_by_time():
     assert all(not s.is_closed for s in out)
     only_3d = [d for d in datums[:2] if "3d" in d["topic"]]
     assert list(openness_from_eye_frames(frames[:1], only_3d, eye_id=0))[0].centre_px == (5, 5)
+
+
+def test_on_the_simulators_eye_video_commanded_double_blinks_become_commands():
+    # The simulator's eye camera, blink kinematics and Pupil datums; its closure intervals are the oracle.
+    from pupil_plugin.core.blink_detector import score_intervals
+    from pupil_plugin.simulator.blinks import closure_at, closure_intervals, commanded_double_blink
+    from pupil_plugin.simulator.eye_camera import EyeCamera
+    from pupil_plugin.simulator.gaze import Fixation, GazeNoise, gaze_datums, gaze_trace, observe_pupil, pupil_datums
+    from pupil_plugin.simulator.head_motion import TABLE_CENTER_M, StaticHead, default_head_pose
+    from pupil_plugin.simulator.world_camera import d435
+    from pupil_plugin.core.eye_events import openness_from_eye_frames
+
+    rng = np.random.default_rng(7)
+    t = np.arange(0.0, 16.0, 1 / 120)
+    fixations = [Fixation(4.0 * k, 4.0 * (k + 1), TABLE_CENTER_M + [0.3 * k - 0.45, 0.1 * (k % 2), 0.0], f"t{k}")
+                 for k in range(4)]
+    blinks = [b for k in range(4) for b in commanded_double_blink(4.0 * k + 1.8, rng=rng, group=k)]
+    camera, noise = EyeCamera(0, resolution=192, seed=7), GazeNoise()
+    trace = gaze_trace(t, StaticHead(default_head_pose(2.0)).T_world_camera(t), fixations,
+                       eye_center_camera_m=camera.eye_center_camera_m, noise=noise, rng=rng)
+    closure = closure_at(t, blinks)
+    observed = observe_pupil(camera, trace, closure, noise=noise, rng=rng)
+    datums_2d, datums_3d = pupil_datums(camera, observed, t)
+    frames = ((t[i], camera.render(observed.projection, closure, i, noise_index=i)) for i in range(len(t)))
+    openness = [s for s in openness_from_eye_frames(frames, datums_2d, eye_id=0) if s]
+    gaze = [g for g in map(gaze_sample_from_pupil, gaze_datums(camera, datums_3d, d435().color)) if g]
+    out = EyeEventDetector().update(openness, gaze)
+    detected = [(e.onset_s, e.offset_s) for e in out.blink_events if isinstance(e, Blink)]
+    score = score_intervals(detected, closure_intervals(blinks))
+    assert score.recall == 1.0 and score.precision == 1.0
+    tolerance = 1 / 120 + 0.010  # one eye frame + 10 ms
+    assert np.max(np.abs(score.onset_errors_s)) <= tolerance and np.max(np.abs(score.offset_errors_s)) <= tolerance
+    assert len(out.commands) == 4
+    for command, k in zip(out.commands, range(4)):
+        assert abs(command.double_blink.first.onset_s - blinks[2 * k].t_half_closed_s) < 0.02

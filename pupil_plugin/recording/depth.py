@@ -15,6 +15,8 @@ reads it. Reading needs numpy, msgpack and cv2 only.
 
 from __future__ import annotations
 
+import functools
+
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -100,9 +102,16 @@ def depth_m_from_units(depth_units, depth_unit_m: float = DEFAULT_DEPTH_UNIT_M) 
     units = np.asarray(depth_units)
     if units.dtype != np.uint16 or units.ndim != 2:
         raise ValueError(f"depth_units must be (H, W) uint16, got {units.dtype} {units.shape}")
-    # In float64, then rounded once: the float32 nearest to the true depth (3500 units of 1 mm give 3.5, not
-    # the 3.5000002 of a float32 product).
-    return (units * _check_unit(depth_unit_m)).astype(np.float32)
+    return _metres_table(_check_unit(depth_unit_m))[units]
+
+
+@functools.lru_cache(maxsize=4)
+def _metres_table(depth_unit_m: float) -> np.ndarray:
+    # Every uint16 value's metres, computed in float64 and rounded once to float32 (3500 units of 1 mm give
+    # exactly 3.5, not the 3.5000002 of a float32 product); a lookup is several times faster than the product.
+    table = (np.arange(MAX_DEPTH_UNITS + 1, dtype=np.float64) * depth_unit_m).astype(np.float32)
+    table.setflags(write=False)
+    return table
 
 
 def encode_depth_png(depth_units) -> bytes:

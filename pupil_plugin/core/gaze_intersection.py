@@ -207,7 +207,12 @@ def _fit_plane_in_depth(points: np.ndarray):
     if np.any(z <= 0):
         return None
     A = points * z[:, None]
-    w, *_ = np.linalg.lstsq(A, z, rcond=None)
+    # Normal equations of the 3-parameter problem: as exact here as an SVD (A is well conditioned: points a
+    # metre or two away, spread over centimetres) and ~50x cheaper for the thousands of points of a patch.
+    try:
+        w = np.linalg.solve(A.T @ A, A.T @ z)
+    except np.linalg.LinAlgError:
+        return None
     norm = np.linalg.norm(w)
     if not np.isfinite(norm) or norm < 1e-9:  # plane through the camera centre: seen edge-on
         return None
@@ -220,9 +225,15 @@ def _curvature_rms(points, centroid, eigenvectors, normal) -> float:
     rel = points - centroid
     u, v = rel @ eigenvectors[:, 2], rel @ eigenvectors[:, 1]
     h = rel @ normal
+    scale = max(float(np.max(np.abs(u))), float(np.max(np.abs(v))), 1e-6)  # condition the 6x6 normal equations
+    u, v = u / scale, v / scale
     Q = np.column_stack([np.ones_like(u), u, v, u * u, u * v, v * v])
-    coefficients, *_ = np.linalg.lstsq(Q, h, rcond=None)
-    return float(np.sqrt(np.mean((Q[:, 3:] @ coefficients[3:] - np.mean(Q[:, 3:] @ coefficients[3:])) ** 2)))
+    try:
+        coefficients = np.linalg.solve(Q.T @ Q, Q.T @ h)
+    except np.linalg.LinAlgError:  # degenerate spread: the spread check reports it
+        return 0.0
+    quadratic = Q[:, 3:] @ coefficients[3:]
+    return float(np.sqrt(np.mean((quadratic - quadratic.mean()) ** 2)))
 
 
 def _select_and_fit(ray: GazeRay, points: np.ndarray, params: IntersectionParams) -> Intersection | NoIntersection:

@@ -267,6 +267,21 @@ class DepthReader:
 
     def units(self, index: int) -> np.ndarray:
         """Frame ``index`` as stored: (H, W) uint16 depth units, 0 = no depth."""
+        units, coarse = self._stored(index)
+        if coarse:
+            units = cv2.resize(units, self.frame_size, interpolation=cv2.INTER_NEAREST_EXACT)
+        return units
+
+    def depth_m(self, index: int) -> np.ndarray:
+        """Frame ``index`` in metres: (H, W) float32, 0 = no depth."""
+        units, coarse = self._stored(index)
+        depth = depth_m_from_units(units, self.depth_unit_m)
+        if coarse:  # convert the few stored pixels, then upsample (the same frame, a quarter of the work)
+            depth = cv2.resize(depth, self.frame_size, interpolation=cv2.INTER_NEAREST_EXACT)
+        return depth
+
+    def _stored(self, index: int) -> tuple[np.ndarray, bool]:
+        """The record's PNG decoded, and whether it is a coarse grid to upsample."""
         datum = self._data[index]
         self._check_header(datum, index)
         units = cv2.imdecode(np.frombuffer(datum["png"], dtype=np.uint8), cv2.IMREAD_UNCHANGED)
@@ -284,13 +299,7 @@ class DepthReader:
         if units is None or units.dtype != np.uint16 or units.shape != expected:
             got = "undecodable bytes" if units is None else f"{units.dtype} {units.shape}"
             raise DecodeError(f"{self.path.name} record {index}: PNG holds {got}, expected uint16 {expected}")
-        if stored is not None:
-            units = cv2.resize(units, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
-        return units
-
-    def depth_m(self, index: int) -> np.ndarray:
-        """Frame ``index`` in metres: (H, W) float32, 0 = no depth."""
-        return depth_m_from_units(self.units(index), self.depth_unit_m)
+        return units, stored is not None
 
     __getitem__ = depth_m
 

@@ -51,7 +51,8 @@ DEFAULT_TIMEOUT_S = 1800.0
 _PREFIX = "bench_"
 
 #: The quick set (``--quick``): module → its arguments (list: command line, dict: keyword arguments of ``main``).
-#: Chosen to finish in a few minutes on two shared cores while still exercising every code path of each module.
+#: Every stage the issue asks numbers for, with shorter runs; the simulator's own benchmarks (render, simulate)
+#: are left to the full run. A few minutes on two shared cores.
 QUICK: dict[str, list | dict] = {
     "bench_gaze_intersection": {"runs": 10},
     "bench_depth_format": [],
@@ -59,6 +60,9 @@ QUICK: dict[str, list | dict] = {
     "bench_eye_events": ["--natural-minutes", "1", "--long-fixation-minutes", "0.5", "--commands", "6"],
     "bench_goal_latency": ["--quick"],
     "bench_localization": ["--speed", "--frames", "20"],
+    "bench_scaling": ["--quick"],
+    "bench_replay": ["--duration", "10", "--no-profile"],
+    "bench_end_to_end": ["--quick"],
     "bench_sim_arm": [],
 }
 

@@ -18,6 +18,14 @@ class Timing:
     def as_dict(self) -> dict:
         return {"name": self.name, "median_ms": self.median_ms, "p95_ms": self.p95_ms, "runs": self.runs}
 
+    @classmethod
+    def from_seconds(cls, name: str, seconds) -> "Timing":
+        """Median and p95 of per-call durations measured elsewhere (``seconds``: a non-empty sequence, s)."""
+        ms = np.asarray(seconds, dtype=np.float64).reshape(-1) * 1e3
+        if ms.size == 0:
+            raise ValueError(f"{name}: no durations to summarise")
+        return cls(name, float(np.median(ms)), float(np.percentile(ms, 95)), int(ms.size))
+
 
 def time_calls(name: str, fn, *, runs: int = 50, warmup: int = 3) -> Timing:
     """Call ``fn()`` ``warmup`` then ``runs`` times; wall-clock per call."""
@@ -28,7 +36,7 @@ def time_calls(name: str, fn, *, runs: int = 50, warmup: int = 3) -> Timing:
         t0 = time.perf_counter()
         fn()
         samples[i] = time.perf_counter() - t0
-    return Timing(name, float(np.median(samples) * 1e3), float(np.percentile(samples, 95) * 1e3), runs)
+    return Timing.from_seconds(name, samples)
 
 
 def compare(ours: Timing, baseline: Timing) -> dict:

@@ -304,3 +304,27 @@ def test_random_poses_anywhere_never_break_the_contract():
         assert frame.face_id.max() <= len(scene.face_surfaces)
         corners = frame.markers.corners_px
         assert np.all((corners >= 0) & (corners <= (319, 179)))
+
+
+def test_every_detected_marker_is_within_half_a_pixel_with_edge_refinement(scene, renderer):
+    """All sizes, small and oblique included: OpenCV's detector finds the markers and the localiser's
+    edge-line corner refinement (``markers.refine_corners``, which the product uses) puts every corner within
+    0.5 px of the projected ground truth — the renderer is right even where OpenCV's own sub-pixel step is not."""
+    from pupil_plugin.core.markers import refine_corners
+
+    detector = cv2.aruco.ArucoDetector(scene.workspace.aruco_dictionary(), cv2.aruco.DetectorParameters())
+    checked = 0
+    for T in _views():
+        frame = renderer.render(T)
+        corners, ids, _ = detector.detectMarkers(frame.bgr)
+        found = {} if ids is None else {int(i): c.reshape(4, 2) for c, i in zip(corners, ids.ravel())}
+        gray = cv2.cvtColor(frame.bgr, cv2.COLOR_BGR2GRAY)
+        for marker_id, truth in zip(frame.markers.ids, frame.markers.corners_px):
+            if int(marker_id) not in found:
+                continue
+            refined, ok = refine_corners(gray, found[int(marker_id)][None])
+            assert np.all(ok), f"marker {marker_id}: edges not found"
+            error = np.abs(refined[0] - truth).max()
+            assert error <= 0.5, f"marker {marker_id} ({_size_px(truth):.0f} px) off by {error:.2f} px"
+            checked += 1
+    assert checked >= 60

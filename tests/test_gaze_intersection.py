@@ -128,6 +128,31 @@ def test_first_surface_wins_over_what_is_behind_it():
     assert beside and abs(beside.point_m[2] - 2.0) < 0.005
 
 
+def ray_passing(point, *, reach_z=2.0, origin=(0.02, 0.015, -0.02)):
+    """The ray from the eye through ``point``, aimed at where it reaches depth ``reach_z``."""
+    origin, point = np.asarray(origin, float), np.asarray(point, float)
+    k = (reach_z - origin[2]) / (point[2] - origin[2])
+    return ray_towards(origin + k * (point - origin), origin=origin)
+
+
+def test_a_surface_the_ray_passes_beside_is_not_the_one_it_hits():
+    # The simulator's marker selection: the ray to a table marker passes 3 cm beside the robot base, whose face is
+    # inside the 4 cm acceptance radius and nearer. The ray hits the wall behind, not the plate's rim.
+    wall = ((0.0, 0.0, 2.0), (0.0, 0.0, -1.0), None)
+    plate = ((0.1, 0.0, 1.4), (0.0, 0.0, -1.0), 0.1)  # x from 0.0 to 0.2
+    depth = render([wall, plate])
+    ray = ray_passing([0.23, 0.0, 1.4])
+    rim_only = IntersectionParams(core_fraction=1.0)  # every inlier counts as reaching the axis: the nearest wins
+    assert abs(intersect_gaze_with_depth(ray, depth, CAMERA, rim_only).point_m[2] - 1.4) < 0.005  # the plate is near
+    result = intersect_gaze_with_depth(ray, depth, CAMERA)
+    assert result and abs(result.point_m[2] - 2.0) < 0.005
+    full = intersect_gaze_with_full_cloud(ray, depth, CAMERA)
+    assert full.n_points == result.n_points and np.allclose(full.point_m, result.point_m)
+    # Nothing behind the rim (the ray overshoots an edge into empty space): the nearest surface is the best guess.
+    alone = intersect_gaze_with_depth(ray, render([plate]), CAMERA)
+    assert alone and abs(alone.point_m[2] - 1.4) < 0.005
+
+
 def test_a_corner_is_not_a_plane():
     # Two perpendicular walls meeting along a vertical edge right where the user looks.
     left = ((0.0, 0.0, 2.0), (1.0, 0.0, -1.0), None)
@@ -166,6 +191,10 @@ def test_bad_arguments_raise():
         intersect_gaze_with_depth(ray_in_world(ray, np.eye(4)), np.zeros((480, 848), np.float32), CAMERA)
     with pytest.raises(ValueError, match="mode"):
         IntersectionParams(mode="sphere")
+    with pytest.raises(ValueError, match="core_fraction"):
+        IntersectionParams(core_fraction=0.0)
+    with pytest.raises(ValueError, match="min_core_points"):
+        IntersectionParams(min_core_points=0)
 
 
 # --- gaze rays from Pupil datums --------------------------------------------------------------------

@@ -9,8 +9,9 @@ the full-cloud computation, which is kept here as the reference and benchmark ba
 After selection:
 
 1. *first surface* — the inliers are sorted by their distance along the ray and split at gaps larger
-   than ``surface_gap_m``; the first cluster with enough points is the surface the user looks at,
-   anything behind it (seen past an edge) is dropped;
+   than ``surface_gap_m``; the first cluster with enough points that reaches the ray's axis (points within
+   ``core_fraction`` of the radius) is the surface the user looks at, anything behind it (seen past an
+   edge) is dropped, and a nearer cluster only at the rim (an object the ray passes beside) is skipped;
 2. *PCA* — the plane normal is the eigenvector of the smallest eigenvalue of the points' covariance,
    its sign chosen to face the camera (the thesis's method, ``normal_fit="pca"``). PCA is total least
    squares: it assumes isotropic noise, but depth noise lies along the viewing rays, so on a plane
@@ -69,6 +70,8 @@ class IntersectionParams:
     planarity_floor_m: float = 0.003
     curvature_floor_m: float = 0.003  #: RMS of the quadratic part of the residuals above which it is not a plane
     min_spread_ratio: float = 0.2  #: sqrt(λ1/λ2): reject line-like point sets
+    core_fraction: float = 0.25  #: a surface the ray hits has points within this share of the radius of its axis
+    min_core_points: int = 3
     normal_fit: str = "depth"  #: "depth" (errors along the viewing rays) or "pca" (thesis)
     require_plane: bool = True  #: False: report non-planar surfaces too (closest-marker mode needs only the point)
 
@@ -87,6 +90,10 @@ class IntersectionParams:
             raise ValueError(f"need 0 <= min_range_m < max_range_m, got {self.min_range_m}, {self.max_range_m}")
         if self.min_points < 3:
             raise ValueError(f"min_points must be >= 3, got {self.min_points}")
+        if not 0 < self.core_fraction <= 1:
+            raise ValueError(f"core_fraction must be in (0, 1], got {self.core_fraction}")
+        if self.min_core_points < 1:
+            raise ValueError(f"min_core_points must be >= 1, got {self.min_core_points}")
 
     def radius_at(self, s_m):
         """Acceptance radius (m) at distance ``s_m`` along the ray."""
@@ -252,14 +259,17 @@ def _select_and_fit(ray: GazeRay, points: np.ndarray, params: IntersectionParams
     gaps = np.flatnonzero(np.diff(s_sorted) > params.surface_gap_m)
     starts = np.concatenate([[0], gaps + 1])
     ends = np.concatenate([gaps + 1, [len(s_sorted)]])
-    surface = None
-    for start, end in zip(starts, ends):
-        if end - start >= params.min_points:
-            surface = order[start:end]
-            break
-    if surface is None:
+    large = [(start, end) for start, end in zip(starts, ends) if end - start >= params.min_points]
+    if not large:
         return NoIntersection("no surface along the gaze ray has enough depth points "
                               f"(largest cluster {int(np.max(ends - starts))})", int(len(s_in)))
+    # The ray meets the first surface that reaches its axis. A nearer one only at the rim of the acceptance
+    # radius is something the ray passes beside (the robot base next to a table marker), not what it hits.
+    # When no surface reaches the axis (the ray overshoots an edge with nothing in range behind it), the
+    # nearest one stays the best guess.
+    core = (distance[keep] <= params.core_fraction * params.radius_at(s_in))[order]
+    start, end = next(((a, b) for a, b in large if np.count_nonzero(core[a:b]) >= params.min_core_points), large[0])
+    surface = order[start:end]
     surface_points = points_in[surface]
     centroid = surface_points.mean(axis=0)
     centred = surface_points - centroid

@@ -57,7 +57,7 @@ QUICK: dict[str, list | dict] = {
     "bench_gaze_intersection": {"runs": 10},
     "bench_depth_format": [],
     "bench_eye_openness": [],
-    "bench_eye_events": ["--natural-minutes", "1", "--long-fixation-minutes", "0.5", "--commands", "6"],
+    "bench_eye_events": ["--scenario", "marker-selection", "--scenario", "pick-and-place"],
     "bench_goal_latency": ["--quick"],
     "bench_localization": ["--speed", "--frames", "20"],
     "bench_scaling": ["--quick"],

@@ -65,7 +65,7 @@ from pupil_plugin.core.command_gate import GateParams
 from pupil_plugin.core.pipeline import Pipeline, PipelineConfig
 from pupil_plugin.core.workspace import default_workspace_path, load_workspace
 from pupil_plugin.recording import PupilRecording
-from pupil_plugin.replay import GAZE, WORLD, feed, open_inputs
+from pupil_plugin.replay import WORLD, feed, open_inputs
 from shared.codec import decode, encode
 from shared.keys import CHANNEL_BY_NAME, TrackerKeys
 from shared.messages import ArmState, GoalRefusal

@@ -26,7 +26,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pupil_plugin.core.eye_events import openness_from_eye_frames
-from pupil_plugin.core.eye_openness import OpennessSample
 from pupil_plugin.core.pipeline import Pipeline, PipelineConfig, PipelineStatus, WorldFrame
 from pupil_plugin.core.workspace import default_workspace_path, load_workspace
 from pupil_plugin.simulator.blinks import closure_at, commanded_double_blink

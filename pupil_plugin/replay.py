@@ -251,8 +251,12 @@ class ReplayInputs:
         depth_ok = depth is not None
         tick = time.perf_counter()
         frames_without_depth = 0
+        frames_without_time = 0
         for _, t, bgr in world.frames():
             tick = timer.add("world video decode", tick)
+            if not np.isfinite(t):  # a damaged timestamps file: such a frame cannot be placed in time
+                frames_without_time += 1
+                continue
             if intrinsics is None:
                 intrinsics = self._intrinsics(bgr.shape[1], bgr.shape[0])
                 if intrinsics is None:
@@ -271,6 +275,9 @@ class ReplayInputs:
                     frames_without_depth += 1
             yield t, WORLD, WorldFrame(t, bgr, depth_m, intrinsics)
             tick = time.perf_counter()
+        if frames_without_time:
+            self.note(f"world_timestamps.npy: {frames_without_time} world frames have no finite timestamp and were "
+                      f"skipped")
         if frames_without_depth:
             self.note(f"{depth.path.name}: {frames_without_depth} world frames had no depth frame within "
                       f"{self.max_depth_offset_s * 1e3:.0f} ms (or it could not be decoded): no pose from depth "

@@ -255,9 +255,6 @@ def test_the_replay_runs_to_the_end_names_the_file_and_uses_the_intact_parts(rec
         assert result.refusals and all(r.reason for r in result.refusals)
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="replay bug: a NaN in world_timestamps.npy reaches depth.nearest() and the replay raises "
-                          "'t_pupil_s must be finite' instead of skipping those frames with a note")
 def test_non_finite_world_timestamps_skip_those_frames_with_a_note(recording, tmp_path):
     copy = damaged_copy(recording, tmp_path,
                         timestamps("world", lambda a: np.where(np.arange(len(a)) % 7 == 3, np.nan, a)))

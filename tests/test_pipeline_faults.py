@@ -251,18 +251,18 @@ def _garbage_frames(stream: Stream):
     bgr, depth, K = stream.bgr, stream.depth_m, stream.intrinsics
     rng = np.random.default_rng(7)
     return [
-        ("float colour", lambda t: WorldFrame(t, bgr.astype(np.float32), depth, K), "pose", "must be uint8"),
-        ("colour of the wrong size", lambda t: WorldFrame(t, bgr[:240], depth, K), "pose", "848x240"),
-        ("five-channel colour", lambda t: WorldFrame(t, np.zeros((480, 848, 5), np.uint8), depth, K), "pose",
+        ("float colour", lambda t: WorldFrame(t, bgr.astype(np.float32), depth, K), "invalid", "must be uint8"),
+        ("colour of the wrong size", lambda t: WorldFrame(t, bgr[:240], depth, K), "invalid", "(240, 848, 3)"),
+        ("five-channel colour", lambda t: WorldFrame(t, np.zeros((480, 848, 5), np.uint8), depth, K), "invalid",
          "(480, 848, 5)"),
-        ("colour not an array", lambda t: WorldFrame(t, bgr[:2].tolist(), depth, K), "pose", "numpy array"),
+        ("colour not an array", lambda t: WorldFrame(t, bgr[:2].tolist(), depth, K), "invalid", "got list"),
         ("huge colour", lambda t: WorldFrame(t, np.zeros((2160, 3840, 3), np.uint8),
-                                             np.zeros((2160, 3840), np.float32), K), "pose", "3840x2160"),
-        ("integer depth", lambda t: WorldFrame(t, bgr, (depth * 1000).astype(np.uint16), K), "pose",
+                                             np.zeros((2160, 3840), np.float32), K), "invalid", "(2160, 3840, 3)"),
+        ("integer depth", lambda t: WorldFrame(t, bgr, (depth * 1000).astype(np.uint16), K), "invalid",
          "float metres"),
-        ("depth of the wrong size", lambda t: WorldFrame(t, bgr, depth[:, :400], K), "pose", "depth has shape"),
-        ("three-channel depth", lambda t: WorldFrame(t, bgr, np.dstack([depth] * 3), K), "pose",
-         "depth has shape (480, 848, 3)"),
+        ("depth of the wrong size", lambda t: WorldFrame(t, bgr, depth[:, :400], K), "invalid", "(480, 400)"),
+        ("three-channel depth", lambda t: WorldFrame(t, bgr, np.dstack([depth] * 3), K), "invalid",
+         "(480, 848, 3)"),
         ("random image and depth", lambda t: WorldFrame(t, rng.integers(0, 256, bgr.shape, dtype=np.uint8),
                                                         rng.random(depth.shape, dtype=np.float32) * 5, K),
          "pose", "no markers"),
@@ -306,8 +306,6 @@ def test_garbage_world_frames_are_refused_with_a_reason_and_change_no_goal(strea
     assert same_goals(result.goals, undisturbed.goals)
 
 
-@pytest.mark.xfail(strict=True, reason="pipeline gap: a frame whose colour image is unusable (wrong dtype, size or "
-                                       "channels) is reported only in pose_reason, not counted in invalid_inputs")
 def test_unusable_colour_images_are_counted_as_invalid_inputs(stream):
     pipeline = Pipeline(PipelineConfig(workspace=stream.workspace))
     pipeline.add_world_frame(WorldFrame(T0_S, stream.bgr.astype(np.float32), stream.depth_m, stream.intrinsics))
@@ -363,8 +361,6 @@ def test_garbage_gaze_datums_are_counted_with_reasons_and_change_no_goal(stream,
     assert len(result.eye_statuses) == fed_gaze(stream)  # none of the garbage became a sample
 
 
-@pytest.mark.xfail(strict=True, reason="gap: a huge gaze datum's refusal reason quotes the whole value "
-                                       "(eye_events._vector), so status.last_invalid_input can be megabytes")
 def test_a_huge_gaze_datum_is_named_not_dumped(stream):
     pipeline = Pipeline(PipelineConfig(workspace=stream.workspace))
     pipeline.add_gaze({**stream.gaze[0], "norm_pos": list(range(1_000_000))})
@@ -443,9 +439,6 @@ def test_a_stream_of_nothing_but_garbage_never_gives_a_goal(stream):
     assert pipeline.status.invalid_inputs > counted  # every gaze datum above, plus the bad frames and openness
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError,
-                   reason="pipeline bug: a finite but absurd Pupil time (1e300 s) overflows the Unix-ns conversion "
-                          "(eye_events.add_gaze / Pipeline._unix_ns: round(inf)) instead of being refused")
 @pytest.mark.parametrize("kind", ["gaze", "world"])
 def test_an_absurd_but_finite_time_is_refused_not_a_crash(stream, kind):
     pipeline = Pipeline(PipelineConfig(workspace=stream.workspace))

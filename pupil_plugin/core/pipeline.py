@@ -186,6 +186,10 @@ class Pipeline:
         if t <= self._newest_world_t:
             self._invalid(f"world frame at {t:.6f} s is not after the previous one ({self._newest_world_t:.6f} s)")
             return
+        problem = _frame_problem(frame)
+        if problem:
+            self._invalid(f"world frame at {t:.6f} s: {problem}")
+            return
         self._newest_world_t = float(t)
         self._push(float(t), _WORLD, frame)
 
@@ -193,6 +197,9 @@ class Pipeline:
         sample = gaze_sample_from_pupil(datum)
         if not sample:
             self._invalid(sample.reason)
+            return
+        if not _finite(sample.t_pupil_s):
+            self._invalid(f"gaze time {sample.t_pupil_s!r} is not a plausible Pupil time")
             return
         self._push(sample.t_pupil_s, _GAZE, sample)
 
@@ -243,6 +250,8 @@ class Pipeline:
         heapq.heappush(self._queue, (t, kind, self._counter, item))
 
     def _invalid(self, reason: str) -> None:
+        if len(reason) > _MAX_REASON_CHARS:  # a huge bad value must not be quoted whole
+            reason = reason[: _MAX_REASON_CHARS - 1] + "…"
         self._update_status(invalid_inputs=self._status.invalid_inputs + 1, last_invalid_input=reason)
 
     def _update_status(self, **changes) -> None:
@@ -371,5 +380,32 @@ class Pipeline:
                 self._update_status(last_refusal=outcome.reason)
 
 
+def _frame_problem(frame: WorldFrame) -> str:
+    """Why a world frame cannot be used at all, or "" (the localiser and the intersection check the rest)."""
+    if not isinstance(frame.intrinsics, CameraIntrinsics):
+        return f"intrinsics must be CameraIntrinsics, got {type(frame.intrinsics).__name__}"
+    width, height = frame.intrinsics.size
+    bgr = frame.bgr
+    if not isinstance(bgr, np.ndarray) or bgr.dtype != np.uint8 or bgr.shape not in ((height, width, 3),
+                                                                                     (height, width)):
+        shape = getattr(bgr, "shape", None)
+        dtype = getattr(bgr, "dtype", type(bgr).__name__)
+        return f"colour image must be uint8 ({height}, {width}[, 3]) for these intrinsics, got {dtype} {shape}"
+    depth = frame.depth_m
+    if depth is not None and (not isinstance(depth, np.ndarray) or depth.shape != (height, width)
+                              or depth.dtype not in (np.float32, np.float64)):
+        shape = getattr(depth, "shape", None)
+        dtype = getattr(depth, "dtype", type(depth).__name__)
+        return f"depth must be float metres ({height}, {width}) aligned to the colour image, got {dtype} {shape}"
+    return ""
+
+
+#: No clock we read is anywhere near this (Pupil time counts from an arbitrary epoch, Unix time is ~1.8e9 s);
+#: beyond it a timestamp is garbage, and converting it to integer nanoseconds would overflow.
+_MAX_ABS_TIME_S = 1e11
+_MAX_REASON_CHARS = 300
+
+
 def _finite(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    return (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            and abs(value) < _MAX_ABS_TIME_S)

@@ -66,6 +66,8 @@ _MAX_JOINT_SPEED_RAD_S = np.full(6, 2.0 * np.pi)
 #: Below this ``singularity_measure`` (m/rad) the arm stops: a stand-in for the firmware's singularity check,
 #: whose threshold is not published. The open workspace sits at 10–60 mm/rad.
 _MIN_SINGULARITY_M = 2e-3
+_IK_ACCEPT_M = 1e-4  # a not-quite-converged cycle still counts within 0.1 mm and 0.05°
+_IK_ACCEPT_RAD = math.radians(0.06)
 _DT = traj.FIRMWARE_DT_S
 
 
@@ -332,7 +334,12 @@ class SimArm:
         # trajectory's absolute pose.
         result = kin.inverse(T_next, self._q + self._qdot * _DT, model=self._model, tol_m=1e-5, tol_rad=1e-4,
                              max_iterations=20)
-        if not result:
+        # Where the solve converges slowly (an ill-conditioned wrist) its best configuration can still be
+        # far inside the arrival tolerance: a cycle off by 0.03 mm / 0.05° is a pose the firmware reaches,
+        # not a reason to stop. Only a real miss stops the arm.
+        usable = bool(result) or (result.position_error_m <= _IK_ACCEPT_M and
+                                  result.rotation_error_rad <= _IK_ACCEPT_RAD)
+        if not usable:
             problem = f"inverse kinematics failed: {result.reason}"
         else:
             q_next = result.q_rad
@@ -341,8 +348,11 @@ class SimArm:
                 i = int(np.flatnonzero(too_fast)[0])
                 problem = (f"joint {i + 1} would turn at {np.degrees(abs(q_next[i] - self._q[i]) / _DT):.0f}°/s "
                            f"(limit {np.degrees(self._max_joint_step_rad[i] / _DT):.0f}°/s): near a singularity")
-            elif result.singularity_m < self._min_singularity_m:
-                problem = f"too close to a singularity (measure {result.singularity_m * 1000:.2f} mm/rad)"
+            else:
+                singularity_m = (result.singularity_m if result
+                                 else kin.singularity_measure(q_next, model=self._model))
+                if singularity_m < self._min_singularity_m:
+                    problem = f"too close to a singularity (measure {singularity_m * 1000:.2f} mm/rad)"
         if problem:
             self._halt()
             self._goal = None

@@ -69,12 +69,14 @@ def progress_bar(total_s: float, *, desc: str, quiet: bool):
     from tqdm import tqdm
 
     total = round(total_s, 1)
-    bar = tqdm(total=total, desc=desc, disable=quiet, file=sys.stderr,
+    bar = tqdm(total=total, desc=desc, disable=quiet, file=sys.stderr, mininterval=0.5,
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} s replayed [{elapsed}<{remaining}]")
 
     def progress(done_s: float, _total_s: float) -> None:
-        bar.n = min(max(done_s, 0.0), total)  # set, not added up: no float drift past 100 %
-        bar.refresh()
+        # update() (not refresh()) so tqdm's rate limit applies: a log file gets a line every 0.5 s, not per frame.
+        target = min(max(done_s, 0.0), total)
+        if target > bar.n:
+            bar.update(target - bar.n)
 
     return bar, progress
 

@@ -26,10 +26,11 @@ aligned to colour, so the intersection gets the same depth samples at either col
 length, 423 px, is below the colour's at 848×480, 611 px); only marker detection sees fewer pixels, and the headset
 pose error it leads to is printed (sub-millimetre on the simulator). 1280×720 runs slower than real time here.
 
-Run: ``python -m benchmarks.bench_goal_accuracy [--quick] [--seeds N] [--size 848x480] [--keep DIR]``. Full: 5 seeds
-of each gaze-intersection location set, the 70 attempts, pick-and-place: about 15 min of CPU on the shared machine
-(``--keep DIR`` keeps the recordings and reuses them on the next run). ``--quick``: one seed per location set, the
-first calibration round (14 attempts), about 4 min.
+Run: ``python -m benchmarks.bench_goal_accuracy [--quick] [--seeds N] [--size 848x480] [--keep DIR] [--white-gaze]``.
+Full: 5 seeds of each gaze-intersection location set, the 70 attempts, pick-and-place: about 12 min on the shared
+machine (``--keep DIR`` keeps the recordings and reuses them on the next run). ``--quick``: one seed per location set,
+the first calibration round (14 attempts), about 3 min (a cut scenario draws other gaze noise than the whole one, so
+its attempts are not the first 14 of the full run). ``--white-gaze``: 1° white gaze jitter only.
 """
 
 from __future__ import annotations
@@ -91,7 +92,8 @@ def section_5_1_scene(folder: Path) -> Path:
     blocks = re.split(r"(?m)^(?=\[\[)", source.read_text())
     kept = [b for b in blocks if not (b.startswith("[[location]]") and re.search(r'name = "gaze_6_1_', b))]
     workspace = re.search(r'(?m)^workspace = "([^"]+)"', blocks[0]).group(1)
-    text = "".join(kept).replace(f'workspace = "{workspace}"', f'workspace = "{(source.parent / workspace).as_posix()}"')
+    absolute = (source.parent / workspace).as_posix()
+    text = "".join(kept).replace(f'workspace = "{workspace}"', f'workspace = "{absolute}"')
     path = folder / "scene_section_5_1.toml"
     path.write_text(text)
     return path
@@ -188,8 +190,8 @@ def score_gaze_intersection(result, truth: dict, config: ReplayConfig) -> list[d
         target, normal = np.asarray(fixation["target_world_m"]), np.asarray(fixation["target_normal_world"])
         out = {"location": command["target_id"], "goal": row["goal_sequence"] is not None,
                "goal_position_error_m": row["position_error_m"], "tool_z_error_deg": row["tool_z_error_deg"],
-               "orientation_error_deg": row["orientation_error_deg"], "point_error_m": math.nan, "normal_error_deg": math.nan, "gaze_limited_error_m": math.nan,
-               "beyond_gaze_m": math.nan}
+               "orientation_error_deg": row["orientation_error_deg"], "point_error_m": math.nan,
+               "normal_error_deg": math.nan, "gaze_limited_error_m": math.nan, "beyond_gaze_m": math.nan}
         if out["goal"]:
             goal = goals[row["goal_sequence"]]
             measured_normal = -matrix_from_quat(goal.orientation_wxyz)[:, 2]
@@ -372,8 +374,8 @@ def report(out: dict) -> None:
         print_locations(f"gaze intersection, {section['title']}, {out['seeds']} seed(s); target: goal position "
                         f"median ≤ {TARGETS['position_m'] * 100:.1f} cm, tool z ≤ {TARGETS['normal_deg']:.0f}°",
                         section["locations"])
-        print_locations("  … the same recordings through the thesis's intersection (fixed 4 cm cylinder, PCA normal), the "
-                        "rest of the pipeline ours", section["thesis_method"])
+        print_locations("  … the same recordings through the thesis's intersection (fixed 4 cm cylinder, PCA normal), "
+                        "the rest of the pipeline ours", section["thesis_method"])
         print_detection("commands", section["detection"])
     m = out["marker_selection"]
     print(f"\nmarker selection, {m['attempts']} attempts: {m['correct']} correct ({m['rate']:.1%}), {m['wrong']} wrong "
@@ -386,7 +388,8 @@ def report(out: dict) -> None:
         print(f"  {miss['expected']}: {miss['verdict']} {miss['selected'] or ''} {miss['reason']}; mean reported gaze "
               f"({offset}) cm from the marker, {'inside' if miss['gaze_limited_in_box'] else 'outside'} its box")
     print_detection("commands", m["detection"])
-    print(f"\npick-and-place (target: within {TARGETS['goal_position_m'] * 100:.0f} cm and {TARGETS['goal_deg']:.0f}°):")
+    print(f"\npick-and-place (target: within {TARGETS['goal_position_m'] * 100:.0f} cm and "
+          f"{TARGETS['goal_deg']:.0f}°):")
     for g in out["pick_and_place"]["goals"]:
         print(f"  {g['expected']}: got {g['target']}, position {g['position_error_m'] * 1000:.1f} mm, tool z "
               f"{g['tool_z_error_deg']:.2f}° (whole orientation {g['orientation_error_deg']:.2f}°) from the ground "
@@ -396,7 +399,8 @@ def report(out: dict) -> None:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_goal_accuracy", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_goal_accuracy",
+                                     description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="one seed per location set, 14 marker attempts")
     parser.add_argument("--seeds", type=int, help="gaze-intersection seeds per location set (default 5, quick 1)")
     parser.add_argument("--size", type=_size, default=(848, 480), help="colour size (default 848x480)")

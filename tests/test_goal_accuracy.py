@@ -57,7 +57,8 @@ def gaze_intersection_drifting(tmp_path_factory):
 @pytest.fixture(scope="module")
 def marker_selection(tmp_path_factory):
     # Cues every 4 s from 2 s in: seven commands (#0-#6) end before 30 s.
-    return simulate_and_replay(tmp_path_factory, "marker-selection", "closest_marker", white_noise=True, duration_s=30.0)
+    return simulate_and_replay(tmp_path_factory, "marker-selection", "closest_marker", white_noise=True,
+                               duration_s=30.0)
 
 
 @pytest.fixture(scope="module")

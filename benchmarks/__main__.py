@@ -64,6 +64,7 @@ QUICK: dict[str, list | dict] = {
     "bench_replay": ["--duration", "10", "--no-profile"],
     "bench_end_to_end": ["--quick"],
     "bench_sim_arm": [],
+    "bench_goal_accuracy": ["--quick"],
 }
 
 _CHILD = "import sys; from benchmarks.__main__ import run_child; sys.exit(run_child(*sys.argv[1:]))"

@@ -10,7 +10,8 @@ check          refused when
 tracker        the goal's tracker is not an allowed tracker (when a list is configured)
 frame          the pose is not in the robot base frame ``world``
 freshness      older than ``max_age_ms`` (default 500 ms) or than its own ``ttl_ms``; or dated in the
-               future beyond ``max_clock_skew_ms`` (a wrong clock is no excuse to act on old data)
+               future beyond ``max_clock_skew_ms`` (a wrong clock is no excuse to act on old data); or
+               decided before the arm last became ready (``EnvelopeState.not_before_unix_ns``)
 sequence       its sequence number is not above the last one seen from that tracker (replays)
 rate           it follows the previous accepted goal by less than ``min_goal_interval_s``
 workspace      its position is outside the workspace box
@@ -161,6 +162,9 @@ class EnvelopeState:
     last_command_sequence: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
     last_goal_accepted_s: float = float("-inf")
     last_command_accepted_s: float = float("-inf")
+    #: Unix ns when the arm last became ready: anything decided before it was meant for a previous run (a
+    #: daemon restarted mid-motion, an arm recovered from a fault) and is refused however young it is.
+    not_before_unix_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -225,6 +229,9 @@ def check_goal(goal: GoalPose, state: EnvelopeState, config: EnvelopeConfig, *, 
     stale = _freshness(goal.t_unix_ns, goal.ttl_ms, now_unix_ns, config)
     if stale:
         return _refuse("freshness", f"goal {goal.sequence} is {stale}"), state
+    if goal.t_unix_ns < state.not_before_unix_ns:
+        return _refuse("freshness", f"goal {goal.sequence} was decided before the arm became ready "
+                                    f"(a previous run's goal)"), state
     last = state.last_goal_sequence.get(goal.tracker_id)
     if last is not None and goal.sequence <= last:
         return _refuse("sequence", f"goal {goal.sequence} replays or precedes goal {last}"), state
@@ -278,6 +285,9 @@ def check_command(command: ArmCommand, state: EnvelopeState, config: EnvelopeCon
     stale = _freshness(command.t_unix_ns, command.ttl_ms, now_unix_ns, config)
     if stale:
         return _refuse("freshness", f"command {command.sequence} ({command.kind.value}) is {stale}"), state
+    if command.kind.value != "stop" and command.t_unix_ns < state.not_before_unix_ns:
+        return _refuse("freshness", f"command {command.sequence} ({command.kind.value}) was decided before the "
+                                    f"arm became ready (a previous run's command)"), state
     last = state.last_command_sequence.get(command.tracker_id)
     if last is not None and command.sequence <= last:
         return _refuse("sequence", f"command {command.sequence} replays or precedes command {last}"), state

@@ -31,7 +31,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from robot_daemon.arm import FINGER_CLOSED, FINGER_OPEN, Arm, ArmError, ArmSnapshot, MotionStatus
 from robot_daemon.config import DaemonConfig
@@ -220,6 +220,9 @@ class Controller:
             return False
         log.info("arm %s ready (%s)", self._arm.backend_name, "recovered" if self._mode is ArmMode.FAULT
                  else "connected")
+        # Nothing decided before this moment executes: not a goal re-sent to a restarted daemon, nor one
+        # decided while the arm was faulted, however young (freshness alone would let a 200 ms old one through).
+        self._envelope = replace(self._envelope, not_before_unix_ns=int(self._clock_unix_ns()))
         self._backoff_s = self._config.robot.reconnect_initial_s
         self._stop_reason = "recovered from a fault" if self._mode is ArmMode.FAULT else ""
         self._take_snapshot(snapshot)

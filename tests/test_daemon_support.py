@@ -50,6 +50,14 @@ def write_config(path: Path, port: int, extra: str = "", *, backend: str = "sim"
     return path
 
 
+def _until_matched(publisher, timeout_s: float = 5.0) -> None:
+    """Wait (without failing) until a subscriber matches: a put before the daemon's subscriber is known to this
+    session is dropped by Zenoh, which made a freshly restarted daemon look as if it ignored the goal."""
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
 def _wait_for(predicate, timeout_s: float, what: str, *, poll_s: float = 0.01):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -160,6 +168,7 @@ class TrackerSession:
                                quality=0.9, tracker_id=tracker_id or self.tracker_id))
 
     def put_goal(self, payload: bytes) -> None:
+        _until_matched(self._goal)
         self._goal.put(payload)
 
     def send_goal(self, position_m, orientation_wxyz, **kwargs) -> bytes:
@@ -168,6 +177,7 @@ class TrackerSession:
         return payload
 
     def send_command(self, kind, *, sequence: int | None = None) -> None:
+        _until_matched(self._command)
         self._command.put(encode(ArmCommand(sequence=self.next_sequence() if sequence is None else sequence,
                                             t_unix_ns=time.time_ns(), kind=kind, tracker_id=self.tracker_id)))
 

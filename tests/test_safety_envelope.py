@@ -167,3 +167,15 @@ def test_accepted_goals_are_inside_the_envelope(positions, ages, sequences, gaps
             assert not (q[2] <= 0.03 and -0.9 <= q[0] <= 0.9 and -0.9 <= q[1] <= 0.15), "path enters the table"
             assert not (np.hypot(q[0], q[1]) <= 0.14 and q[2] <= 0.32), "path enters the base"
         last_sequence, last_accept_s, arm = sequence, now_s, p
+
+
+def test_nothing_decided_before_the_arm_became_ready_is_accepted():
+    ready = EnvelopeState(not_before_unix_ns=NOW_NS - 50_000_000)  # the arm became ready 50 ms ago
+    verdict, _ = judge(goal(age_ms=100), ready)  # young enough for freshness, but from the previous run
+    assert not verdict and verdict.check == "freshness" and "before the arm became ready" in verdict.reason
+    assert judge(goal(age_ms=10), ready)[0]
+    home = ArmCommand(sequence=1, t_unix_ns=NOW_NS - 100_000_000, kind=CommandKind.HOME)
+    verdict, _ = check_command(home, ready, CONFIG, now_unix_ns=NOW_NS, now_monotonic_s=1.0)
+    assert not verdict and verdict.check == "freshness"
+    stop = ArmCommand(sequence=2, t_unix_ns=NOW_NS - 100_000_000, kind=CommandKind.STOP)
+    assert check_command(stop, ready, CONFIG, now_unix_ns=NOW_NS, now_monotonic_s=1.0)[0]  # a stop always may

@@ -63,7 +63,7 @@ def _openness_samples(recording, eye_id: int, params, *, quiet: bool):
     prefix = f"pupil.{eye_id}."
     datums = (pupil[i] for i, topic in enumerate(pupil.topics) if topic.startswith(prefix))
     video = recording.video(f"eye{eye_id}")
-    frames = ((t, image) for _, t, image in tqdm(video.frames(), total=len(video), desc=f"eye{eye_id}",
+    frames = ((t, image) for _, t, image in tqdm(video.gray_frames(), total=len(video), desc=f"eye{eye_id}",
                                                  unit="frame", disable=quiet))
     return [s for s in openness_from_eye_frames(frames, datums, eye_id=eye_id, params=params) if s]
 

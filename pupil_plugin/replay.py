@@ -2,7 +2,8 @@
 
 The recording's parts become the pipeline's three inputs, merged into one time-ordered stream:
 
-- world frames: ``world.mp4`` + ``world_timestamps.npy``, the camera model from ``world.intrinsics``, and the depth
+- world frames: ``world.mp4`` (decoded to gray: the video's luma, all the pipeline looks at) +
+  ``world_timestamps.npy``, the camera model from ``world.intrinsics``, and the depth
   frame of ``depth.pldata`` nearest in time (none when it is more than ``max_depth_offset_s`` away, or when the
   recording has no depth);
 - gaze datums: ``gaze.pldata``, in time order;
@@ -11,7 +12,7 @@ The recording's parts become the pipeline's three inputs, merged into one time-o
 
 They are pushed in time order and ``process()`` runs after every world frame — exactly the batches a Capture
 plugin makes — so the goals equal the plugin's for the same data. Decoding (video, depth PNGs, eye video) runs on
-background threads: OpenCV releases the GIL while decoding, so it overlaps with the pipeline on a second core.
+background threads: PyAV and OpenCV release the GIL while decoding, so it overlaps with the pipeline on a second core.
 
 What a recording lacks or has damaged is said in ``ReplayResult.notes``, naming the file and what could not run
 because of it; everything that can run still runs. ``write_outputs`` writes what the pipeline produced as Pupil
@@ -252,18 +253,19 @@ class ReplayInputs:
         tick = time.perf_counter()
         frames_without_depth = 0
         frames_without_time = 0
-        for _, t, bgr in world.frames():
+        # Gray is all the pipeline looks at (marker detection), and the decoder's luma is a third of a BGR decode.
+        for _, t, gray in world.gray_frames():
             tick = timer.add("world video decode", tick)
             if not np.isfinite(t):  # a damaged timestamps file: such a frame cannot be placed in time
                 frames_without_time += 1
                 continue
             if intrinsics is None:
-                intrinsics = self._intrinsics(bgr.shape[1], bgr.shape[0])
+                intrinsics = self._intrinsics(gray.shape[1], gray.shape[0])
                 if intrinsics is None:
                     return
-                if depth_ok and depth.frame_size != (bgr.shape[1], bgr.shape[0]):
+                if depth_ok and depth.frame_size != (gray.shape[1], gray.shape[0]):
                     self.note(f"{depth.path.name}: frames of {depth.frame_size[0]}x{depth.frame_size[1]} are not "
-                              f"aligned to the {bgr.shape[1]}x{bgr.shape[0]} world video (aligning needs the "
+                              f"aligned to the {gray.shape[1]}x{gray.shape[0]} world video (aligning needs the "
                               f"depth-to-colour extrinsics, which a recording does not hold): depth not used")
                     depth_ok = False
                 tick = time.perf_counter()
@@ -273,7 +275,7 @@ class ReplayInputs:
                 tick = timer.add("depth decode", tick)
                 if depth_m is None:
                     frames_without_depth += 1
-            yield t, WORLD, WorldFrame(t, bgr, depth_m, intrinsics)
+            yield t, WORLD, WorldFrame(t, gray, depth_m, intrinsics)
             tick = time.perf_counter()
         if frames_without_time:
             self.note(f"world_timestamps.npy: {frames_without_time} world frames have no finite timestamp and were "
@@ -334,7 +336,7 @@ class ReplayInputs:
     def _openness_events(self, eye_id: int):
         video, timer = self.eye_videos[eye_id], self.timer
         tick = time.perf_counter()
-        frames = ((t, image) for _, t, image in video.frames())
+        frames = ((t, image) for _, t, image in video.gray_frames())
         for sample in openness_from_eye_frames(frames, self.pupil_datums[eye_id], eye_id=eye_id,
                                                params=self.openness_params):
             timer.add(f"eye{eye_id} video + openness", tick)

@@ -123,3 +123,56 @@ def test_writer_rejects_bad_frames_and_times(tmp_path):
         writer.write(smooth_frame(2), 3.0)
     with pytest.raises(FileExistsError):
         VideoWriter(tmp_path, "world", frame_size=(W, H), fps=30)
+
+
+# --- gray frames (the replay's world and eye input) ---
+
+
+def test_gray_frames_are_the_bgr_frames_in_gray(tmp_path):
+    frames = [smooth_frame(i) for i in range(10)]
+    cv2_video(tmp_path, "world", frames, 2.0 + np.arange(10) * 0.1)
+    reader = VideoReader(tmp_path, "world")
+    gray, bgr = list(reader.gray_frames()), list(reader.frames())
+    assert [(i, t) for i, t, _ in gray] == [(i, t) for i, t, _ in bgr]
+    for (_, _, g), (_, _, colour) in zip(gray, bgr):
+        assert g.shape == (H, W) and g.dtype == np.uint8 and g.flags.c_contiguous
+        # The same decoded picture: the luma, or BGR converted back to gray (chroma rounding only).
+        assert np.abs(g.astype(int) - cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)).max() <= 3
+    assert [i for i, _, _ in reader.gray_frames(7)] == [7, 8, 9]
+    assert [i for i, _, _ in reader.gray_frames(2, 4)] == [2, 3]
+    assert list(reader.gray_frames(5, 5)) == []
+
+
+def test_gray_frames_without_pyav_come_from_opencv(tmp_path, monkeypatch):
+    cv2_video(tmp_path, "world", [smooth_frame(i) for i in range(4)], np.arange(4) / 30.0)
+    reader = VideoReader(tmp_path, "world")
+    monkeypatch.setitem(__import__("sys").modules, "av", None)  # `import av` raises ImportError
+    for (_, _, g), (_, _, colour) in zip(reader.gray_frames(), reader.frames()):
+        np.testing.assert_array_equal(g, cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY))
+
+
+def test_gray_frames_of_a_full_range_mjpeg_video_are_not_stretched(tmp_path):
+    """Capture records MJPEG (full-range yuvj) in .mp4: its luma is gray as it is; video-range luma is stretched."""
+    av = pytest.importorskip("av")
+    levels = (5, 128, 250)
+    with av.open(str(tmp_path / "world.mp4"), "w") as container:
+        stream = container.add_stream("mjpeg", rate=30)
+        stream.width, stream.height, stream.pix_fmt = W, H, "yuvj420p"
+        for level in levels:
+            frame = av.VideoFrame.from_ndarray(np.full((H, W, 3), level, np.uint8), format="bgr24")
+            container.mux(stream.encode(frame.reformat(format="yuvj420p")))
+        container.mux(stream.encode())
+    np.save(tmp_path / "world_timestamps.npy", np.arange(len(levels)) / 30.0)
+    gray = [g for _, _, g in VideoReader(tmp_path, "world").gray_frames()]
+    assert [int(np.median(g)) for g in gray] == pytest.approx(levels, abs=2)
+
+
+def test_gray_frames_say_when_the_video_ends_early(tmp_path):
+    cv2_video(tmp_path, "world", [smooth_frame(i) for i in range(10)], np.arange(10) / 30.0)
+    reader = VideoReader(tmp_path, "world")
+    reader.timestamps = np.arange(14) / 30.0  # promises more frames than the file holds
+    seen = []
+    with pytest.raises(FrameCountMismatchError, match="could only decode 10 frames"):
+        for index, _, _ in reader.gray_frames():
+            seen.append(index)
+    assert seen == list(range(10))

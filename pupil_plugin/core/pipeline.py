@@ -59,8 +59,9 @@ class WorldFrame:
     Attributes
     ----------
     t_pupil_s : float
-    bgr : (H, W, 3) uint8
-        Distorted colour image.
+    bgr : (H, W, 3) or (H, W) uint8
+        Distorted colour image (BGR), or its gray version: marker detection looks at gray only, so a host that
+        has gray for free (the replay decodes the video's luma) saves the conversion.
     depth_m : (H, W) float32 or None
         Depth in metres aligned to the colour image (0 = invalid); None when the camera has no depth.
     intrinsics : CameraIntrinsics

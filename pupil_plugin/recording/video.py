@@ -7,11 +7,15 @@ OpenCV's FFmpeg writer has no bit-rate or quality option, so the video is lossy 
 keyframe of a sharp checkerboard, more on later frames); exact pixels belong to the simulator, not to the file.
 
 Reading: any video OpenCV's FFmpeg backend decodes (Capture also writes raw MJPEG inside ``.mp4``), lazily, one
-frame at a time.
+frame at a time, as BGR (:meth:`VideoReader.frames`) or as gray (:meth:`VideoReader.gray_frames`). Gray frames come
+from PyAV (FFmpeg's own Python binding) as the decoder's luma plane, stretched from video range to full range: the
+same values FFmpeg's gray conversion gives, without the YUV → BGR → gray round trip, which cost two thirds of the
+decode time at 1280×720 (measured in ``benchmarks/bench_replay.py``). Without PyAV they come from OpenCV's BGR.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -221,6 +225,48 @@ class VideoReader:
         finally:
             capture.release()
 
+    def gray_frames(self, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, float, np.ndarray]]:
+        """Like :meth:`frames`, with (h, w) uint8 gray images (full range, as ``COLOR_BGR2GRAY`` would give within
+        the chroma rounding of the BGR conversion, ±3 levels).
+
+        Raises
+        ------
+        FrameCountMismatchError
+            As :meth:`frames`; also when FFmpeg reports a damaged packet (frames before it are yielded).
+        """
+        n = len(self)
+        stop = n if stop is None else min(int(stop), n)
+        start = max(int(start), 0)
+        if start >= stop:
+            return
+        try:
+            import av
+        except ImportError:  # PyAV is a dependency; a bare environment still replays, a little slower
+            for index, t, bgr in self.frames(start, stop):
+                yield index, t, cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
+            return
+        index = 0
+        try:
+            with av.open(str(self.path)) as container:
+                stream = container.streams.video[0]
+                # FFmpeg's frame threads pay off on large frames only (measured: 0.66 → 0.50 ms at 1280×720, slower
+                # on 192×192 eye frames).
+                stream.thread_type = "AUTO" if stream.width * stream.height >= 640 * 480 else "NONE"
+                for frame in container.decode(stream):
+                    if index >= stop:
+                        break
+                    if index >= start:
+                        yield index, float(self.timestamps[index]), _gray_from_av_frame(frame)
+                    index += 1
+        except av.FFmpegError as exc:
+            raise FrameCountMismatchError(f"{self.path.name}: FFmpeg could only decode {index} frames ({exc}); its "
+                                          f"container says {self.video_frame_count} and "
+                                          f"{self.timestamps_path.name} has {len(self.timestamps)} timestamps") from exc
+        if index < stop:
+            raise FrameCountMismatchError(
+                f"{self.path.name} could only decode {index} frames, but its container says "
+                f"{self.video_frame_count} and {self.timestamps_path.name} has {len(self.timestamps)} timestamps")
+
     def __iter__(self) -> Iterator[tuple[int, float, np.ndarray]]:
         return self.frames()
 
@@ -242,3 +288,28 @@ class VideoReader:
 
     def __repr__(self) -> str:
         return f"VideoReader({str(self.path)!r}, frames={len(self)}, damage={len(self.damage)})"
+
+
+#: Planar YUV formats whose first plane is the luma; the "j" ones (JPEG, as Capture's MJPEG) are full range already.
+_LUMA_FIRST = ("yuv420p", "yuv422p", "yuv444p", "yuv411p", "yuv440p", "nv12", "nv21")
+_FULL_RANGE = ("yuvj420p", "yuvj422p", "yuvj444p", "yuvj411p", "yuvj440p", "gray")
+_AVCOL_RANGE_JPEG = 2  # FFmpeg's AVCOL_RANGE_JPEG: the stream says its luma is full range
+
+
+@functools.lru_cache(maxsize=1)
+def _full_range_table() -> np.ndarray:
+    """Video-range luma (16–235) → full range (0–255), rounded and clipped, as FFmpeg's gray conversion does."""
+    luma = np.arange(256, dtype=np.float64)
+    return np.clip(np.rint((luma - 16.0) * 255.0 / 219.0), 0, 255).astype(np.uint8)
+
+
+def _gray_from_av_frame(frame) -> np.ndarray:
+    """A PyAV video frame as an (h, w) uint8 full-range gray image."""
+    name = frame.format.name
+    if name in _LUMA_FIRST or name in _FULL_RANGE:
+        plane = frame.planes[0]
+        luma = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)[:, :frame.width]
+        if name in _FULL_RANGE or getattr(frame, "color_range", 0) == _AVCOL_RANGE_JPEG:
+            return luma.copy()
+        return cv2.LUT(luma, _full_range_table())
+    return frame.to_ndarray(format="gray")

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -146,6 +147,26 @@ def pixel_rays(intrinsics: CameraIntrinsics) -> np.ndarray:
     return _pixel_rays_cached(intrinsics)
 
 
+class _RayPlanes(NamedTuple):
+    """The pixel rays as float32 planes, for the box prefilter."""
+
+    x: np.ndarray  #: (H, W) float32, ray x (z = 1)
+    y: np.ndarray  #: (H, W) float32
+    norm2: np.ndarray  #: (H, W) float32, |ray|²
+    max_norm: float  #: the largest |ray| in the image
+
+
+@lru_cache(maxsize=8)
+def _ray_planes(intrinsics: CameraIntrinsics) -> _RayPlanes:
+    rays = pixel_rays(intrinsics)
+    norm2 = np.einsum("hwk,hwk->hw", rays, rays)
+    planes = _RayPlanes(rays[..., 0].astype(np.float32), rays[..., 1].astype(np.float32), norm2.astype(np.float32),
+                        float(np.sqrt(norm2.max())))
+    for plane in planes[:3]:
+        plane.setflags(write=False)
+    return planes
+
+
 def _check_inputs(ray: GazeRay, depth_m, intrinsics: CameraIntrinsics):
     if not isinstance(ray, GazeRay):
         raise ValueError(f"ray must be a GazeRay, got {type(ray).__name__}")
@@ -160,15 +181,31 @@ def _check_inputs(ray: GazeRay, depth_m, intrinsics: CameraIntrinsics):
     return depth
 
 
-def _band_pixels(ray: GazeRay, intrinsics: CameraIntrinsics, params: IntersectionParams):
-    """Linear pixel indices within the acceptance radius of the ray's image, over the useful range."""
-    # Discs at samples along the ray, joined by thick lines; geometric spacing because the image of
-    # the ray shrinks with distance.
-    s = np.geomspace(max(params.min_range_m, 1e-3), params.max_range_m, 64)
+@lru_cache(maxsize=8)
+def _range_samples(min_range_m: float, max_range_m: float) -> np.ndarray:
+    # Geometric spacing because the image of the ray shrinks with distance.
+    s = np.geomspace(max(min_range_m, 1e-3), max_range_m, 64)
+    s.setflags(write=False)
+    return s
+
+
+class _Band(NamedTuple):
+    """The band around the ray's image: discs at samples along the ray, joined by thick lines."""
+
+    sample_index: np.ndarray  #: (n,) int, which of ``_range_samples`` each disc is drawn at
+    centres: np.ndarray  #: (n, 2) int32 disc centres, pixels relative to the box corner (x0, y0)
+    radii: np.ndarray  #: (n,) int32 disc radii, pixels
+    box: tuple  #: (x0, y0, x1, y1), the pixels the band can cover: [x0, x1) × [y0, y1)
+
+
+def _band_discs(ray: GazeRay, intrinsics: CameraIntrinsics, params: IntersectionParams) -> _Band | None:
+    """The band's discs, or None when the ray's useful range is not in view."""
+    s = _range_samples(params.min_range_m, params.max_range_m)
     points = ray.origin_m + s[:, None] * ray.direction
     in_front = points[:, 2] > 0.05
     if not np.any(in_front):
-        return np.empty(0, dtype=np.int64)
+        return None
+    index = np.flatnonzero(in_front)
     s, points = s[in_front], points[in_front]
     pixels = intrinsics.project(points)
     # A point r from the ray images at most ~f·r/z from the ray's image; the margin covers obliquity
@@ -181,26 +218,189 @@ def _band_pixels(ray: GazeRay, intrinsics: CameraIntrinsics, params: Intersectio
         & (pixels[:, 1] > -radius_px) & (pixels[:, 1] < h + radius_px)
     )
     if not np.any(visible):
-        return np.empty(0, dtype=np.int64)
-    pixels, radius_px = pixels[visible], radius_px[visible]
-    # Draw the band into a mask cropped to its bounding box (cv2 draws thick discs in C).
+        return None
+    index, pixels, radius_px = index[visible], pixels[visible], radius_px[visible]
     pad = int(np.ceil(radius_px.max())) + 2
     x0 = max(int(np.floor(pixels[:, 0].min())) - pad, 0)
     y0 = max(int(np.floor(pixels[:, 1].min())) - pad, 0)
     x1 = min(int(np.ceil(pixels[:, 0].max())) + pad, w)
     y1 = min(int(np.ceil(pixels[:, 1].max())) + pad, h)
     if x1 <= x0 or y1 <= y0:
-        return np.empty(0, dtype=np.int64)
-    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        return None
     centres = np.round(pixels - (x0, y0)).astype(np.int32)
     radii = np.ceil(radius_px).astype(np.int32) + 1
-    for (cx, cy), r in zip(centres, radii):
+    return _Band(index, centres, radii, (x0, y0, x1, y1))
+
+
+def _band_pixels(ray: GazeRay, intrinsics: CameraIntrinsics, params: IntersectionParams):
+    """Linear pixel indices within the acceptance radius of the ray's image, over the useful range."""
+    band = _band_discs(ray, intrinsics, params)
+    if band is None:
+        return np.empty(0, dtype=np.int64)
+    x0, y0, x1, y1 = band.box
+    # Drawn into a mask cropped to the box (cv2 draws thick discs in C).
+    mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    for (cx, cy), r in zip(band.centres, band.radii):
         cv2.circle(mask, (int(cx), int(cy)), int(r), 255, thickness=-1)
-    for i in range(len(centres) - 1):  # join consecutive discs so no gap opens between samples
-        r = int(min(radii[i], radii[i + 1]))
-        cv2.line(mask, tuple(map(int, centres[i])), tuple(map(int, centres[i + 1])), 255, thickness=2 * r + 1)
+    for i in range(len(band.centres) - 1):  # join consecutive discs so no gap opens between samples
+        r = int(min(band.radii[i], band.radii[i + 1]))
+        cv2.line(mask, tuple(map(int, band.centres[i])), tuple(map(int, band.centres[i + 1])), 255,
+                 thickness=2 * r + 1)
     ys, xs = np.nonzero(mask)
-    return (ys + y0).astype(np.int64) * w + (xs + x0)
+    return (ys + y0).astype(np.int64) * intrinsics.width + (xs + x0)
+
+
+_U32 = 2.0**-24  # float32 unit roundoff
+
+
+def _box_candidates(depth: np.ndarray, band: _Band, ray: GazeRay, intrinsics: CameraIntrinsics,
+                    params: IntersectionParams, correction: DepthCorrection | None):
+    """Pixels of the band's box that may satisfy Eq. 5.1: a superset of those that do, row-major.
+
+    Float32 arithmetic on the box, with every threshold widened by a bound on its rounding error, so a point
+    that Eq. 5.1 keeps in float64 is never dropped here (the exact test follows on the few that pass).
+
+    Returns
+    -------
+    (flat, raw) or None
+        ``flat`` (K,) int indices into the box (row-major), ``raw`` the box's depth (h, w), contiguous, in the
+        input dtype; None when no error bound can be given (infinite depth in the box).
+    """
+    x0, y0, x1, y1 = band.box
+    raw = np.ascontiguousarray(depth[y0:y1, x0:x1])
+    measured = raw if raw.dtype == np.float32 else raw.astype(np.float32)
+    identity = correction is None or correction.is_identity
+    if identity and raw.dtype == np.float32:
+        z, z_error = measured, 0.0  # the float64 depth is exactly the float32 one
+    else:
+        # |z32 - z64| for every valid depth in the box: Horner's bound, 2n roundings of relative size u on
+        # Σ|c_k| z^k, the coefficients' and the input's rounding to float32 (one more u each, the input's
+        # scaled by the derivative), all bounded with the box's largest depth m ≥ 1.
+        largest = float(np.fmax.reduce(measured, axis=None))
+        if not np.isfinite(largest):
+            return None
+        m = max(largest, 1.0)
+        coefficients = (1.0, 0.0) if identity else correction.coefficients
+        n = len(coefficients) - 1
+        z_error = 4 * (n + 1) * _U32 * sum((n - k + 1) * abs(c) * m ** (n - k) for k, c in enumerate(coefficients))
+        if identity:
+            z = measured
+        else:
+            z = np.full(measured.shape, np.float32(coefficients[0]))
+            for c in coefficients[1:]:
+                z *= measured
+                z += np.float32(c)
+    planes = _ray_planes(intrinsics)
+    x = planes.x[y0:y1, x0:x1]
+    y = planes.y[y0:y1, x0:x1]
+    o, d = ray.origin_m, ray.direction
+    # Error bounds for a point P = z·r that Eq. 5.1 keeps: |P| ≤ |o| + max range + radius =: L and its
+    # distance to the axis e ≤ radius. s = z (r·d) − o·d: float32 rounding ≤ ~8u·L·ρ (ρ = max |r|), depth
+    # error ≤ ρ·Δz. q = |P − o|² − s² = e²: rounding of terms up to L² ≤ ~30u·L²·ρ², and the depth error
+    # moves e² by 2e·(r·Δz) at most (its first-order change along the pixel's ray). Margins: 4x those.
+    r_bound = max(params.radius_m, params.max_radius_m)
+    rho = planes.max_norm
+    length = float(np.sqrt(o @ o)) + params.max_range_m + r_bound
+    ds = rho * z_error + 32 * _U32 * length * rho
+    dq = 2 * r_bound * rho * z_error + (rho * z_error) ** 2 + 128 * _U32 * (length * rho) ** 2
+    f32 = np.float32
+    with np.errstate(over="ignore", invalid="ignore"):
+        along = x * f32(d[0])
+        along += y * f32(d[1])
+        along += f32(d[2])
+        s = z * along
+        s -= f32(o @ d)
+        twice = x * f32(2 * o[0])
+        twice += y * f32(2 * o[1])
+        twice += f32(2 * o[2])
+        q = z * planes.norm2[y0:y1, x0:x1]
+        q -= twice
+        q *= z
+        q += f32(o @ o)
+        q -= s * s
+        if params.mode == "cone":
+            limit = s + f32(ds)
+            limit *= f32(np.tan(np.radians(params.cone_half_angle_deg)))
+            np.minimum(np.maximum(limit, f32(params.radius_m), out=limit), f32(params.max_radius_m), out=limit)
+            limit *= limit
+            limit += f32(dq)
+        else:
+            limit = f32(params.radius_m**2 + dq)
+        near = q <= limit
+        near &= s >= f32(params.min_range_m - ds)
+        near &= s <= f32(params.max_range_m + ds)
+    return np.flatnonzero(near), raw
+
+
+def _in_discs(px: np.ndarray, py: np.ndarray, s: np.ndarray, band: _Band, params: IntersectionParams) -> bool:
+    """Whether every pixel (box coordinates) is inside one of the band's discs, hence in the band.
+
+    cv2.circle (filled, 8-connected) fills every pixel within ``radius`` of the centre (midpoint algorithm:
+    a row half-width shrinks only once x² + y² exceeds radius²); ``radius − 1`` leaves a pixel of slack.
+    Each pixel is tried against the disc drawn nearest its distance along the ray, then against all.
+    """
+    samples = _range_samples(params.min_range_m, params.max_range_m)
+    per_step = (len(samples) - 1) / np.log(samples[-1] / samples[0])
+    nearest = np.rint(np.log(np.maximum(s, samples[0]) / samples[0]) * per_step)
+    nearest = np.minimum(nearest, len(samples) - 1).astype(np.intp)
+    slot = np.full(len(samples), -1, dtype=np.intp)
+    slot[band.sample_index] = np.arange(len(band.sample_index))
+    disc = slot[nearest]
+    drawn = disc >= 0
+    disc[~drawn] = 0
+    dx = px - band.centres[disc, 0]
+    dy = py - band.centres[disc, 1]
+    r = band.radii[disc] - 1
+    inside = drawn & (dx * dx + dy * dy <= r * r)
+    if inside.all():
+        return True
+    rest = ~inside
+    dx = px[rest, None] - band.centres[None, :, 0]
+    dy = py[rest, None] - band.centres[None, :, 1]
+    r = band.radii - 1
+    return bool(np.all(np.any(dx * dx + dy * dy <= r * r, axis=1)))
+
+
+def _select_in_box(depth, band: _Band, ray: GazeRay, intrinsics: CameraIntrinsics, params: IntersectionParams,
+                   correction: DepthCorrection | None):
+    """Eq. 5.1 on the band's pixels without drawing the band: (points, s, distance, keep) as the band gives them.
+
+    The prefilter's pixels keep their row-major order, the band's order, and go through the same float64
+    arithmetic as the band's, so the selected points and every number computed from them are the band's own.
+    Pixels outside the band must not be selected: each selected pixel is checked to lie in one of its discs.
+    Returns a NoIntersection when the band has no valid depth, or None when the band must be drawn to decide.
+    """
+    candidates = _box_candidates(depth, band, ray, intrinsics, params, correction)
+    if candidates is None:
+        return None
+    flat, raw = candidates
+    x0, y0, x1, y1 = band.box
+    z = raw.reshape(-1)[flat].astype(np.float64)
+    valid = np.isfinite(z) & (z > 0)
+    if not valid.all():
+        flat, z = flat[valid], z[valid]
+    py, px = np.divmod(flat, x1 - x0)
+    if correction is not None:
+        z = correction.apply(z)
+    linear = (py + y0) * intrinsics.width + (px + x0)
+    points = pixel_rays(intrinsics).reshape(-1, 3)[linear] * z[:, None]
+    s, distance, keep = _equation_5_1(ray, points, params)
+    kept = np.flatnonzero(keep)
+    if kept.size:
+        if not _in_discs(px[kept], py[kept], s[kept], band, params):
+            return None
+        return points, s, distance, keep
+    # Nothing selected: is there valid depth in the band at all (the reasons differ)? A disc's centre is in it.
+    cx, cy = band.centres[:, 0], band.centres[:, 1]
+    in_box = (cx >= 0) & (cx < x1 - x0) & (cy >= 0) & (cy < y1 - y0)
+    if not np.any(in_box):
+        return None
+    at_centres = raw[cy[in_box], cx[in_box]]
+    if np.any(np.isfinite(at_centres) & (at_centres > 0)):
+        return points, s, distance, keep
+    if not np.any(np.isfinite(raw) & (raw > 0)):
+        return NoIntersection("no valid depth near the gaze ray")
+    return None
 
 
 def _fit_plane_in_depth(points: np.ndarray):
@@ -243,13 +443,24 @@ def _curvature_rms(points, centroid, eigenvectors, normal) -> float:
     return float(np.sqrt(np.mean((quadratic - quadratic.mean()) ** 2)))
 
 
-def _select_and_fit(ray: GazeRay, points: np.ndarray, params: IntersectionParams) -> Intersection | NoIntersection:
-    """Eq. 5.1 selection, first surface, PCA normal and planarity for candidate points (N, 3)."""
+def _equation_5_1(ray: GazeRay, points: np.ndarray, params: IntersectionParams):
+    """(s, distance, keep) of candidate points (N, 3): distance along the ray, to it, and Eq. 5.1's selection."""
     rel = points - ray.origin_m
     s = rel @ ray.direction
     # |p × g| / |g| with |g| = 1 (Eq. 5.1): distance of each point to the gaze line.
     distance = np.linalg.norm(rel - s[:, None] * ray.direction, axis=1)
     keep = (s >= params.min_range_m) & (s <= params.max_range_m) & (distance <= params.radius_at(s))
+    return s, distance, keep
+
+
+def _select_and_fit(ray: GazeRay, points: np.ndarray, params: IntersectionParams) -> Intersection | NoIntersection:
+    """Eq. 5.1 selection, first surface, PCA normal and planarity for candidate points (N, 3)."""
+    return _fit_first_surface(ray, points, *_equation_5_1(ray, points, params), params)
+
+
+def _fit_first_surface(ray: GazeRay, points, s, distance, keep, params: IntersectionParams
+                       ) -> Intersection | NoIntersection:
+    """First surface, PCA normal and planarity of the points Eq. 5.1 keeps."""
     if np.count_nonzero(keep) < params.min_points:
         return NoIntersection(f"only {np.count_nonzero(keep)} depth points near the gaze ray "
                               f"(need {params.min_points})", int(np.count_nonzero(keep)))
@@ -351,7 +562,19 @@ def intersect_gaze_with_depth(ray: GazeRay, depth_m, intrinsics: CameraIntrinsic
         Depth bias correction (thesis Eq. 4.1) applied to the depth values used; None = depth is already correct.
     """
     depth = _check_inputs(ray, depth_m, intrinsics)
-    band = _band_pixels(ray, intrinsics, params)
+    band = _band_discs(ray, intrinsics, params)
+    if band is None:
+        return NoIntersection("the gaze ray does not cross the depth image")
+    selected = _select_in_box(depth, band, ray, intrinsics, params, correction)
+    if isinstance(selected, NoIntersection):
+        return selected
+    if selected is not None:
+        return _fit_first_surface(ray, *selected, params)
+    return _intersect_in_band(depth, _band_pixels(ray, intrinsics, params), ray, intrinsics, params, correction)
+
+
+def _intersect_in_band(depth, band, ray, intrinsics, params, correction) -> Intersection | NoIntersection:
+    """Eq. 5.1 and the fit on the band's pixels (linear indices), drawn: the cases the box cannot decide."""
     if band.size == 0:
         return NoIntersection("the gaze ray does not cross the depth image")
     z = depth.reshape(-1)[band].astype(np.float64)

@@ -15,13 +15,14 @@ predicted regions come up (nearly) empty.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import Mapping
 
 import cv2
 import numpy as np
 
-from pupil_plugin.core.camera import CameraIntrinsics
+from pupil_plugin.core.camera import CameraIntrinsics, _undistort_points
 
 __all__ = [
     "MarkerDetections",
@@ -126,17 +127,30 @@ def make_aruco_detector(dictionary: str | int = "DICT_4X4_50",
 def to_gray(image) -> np.ndarray:
     """8-bit grayscale view of a BGR (H, W, 3), BGRA (H, W, 4) or gray (H, W) / (H, W, 1) uint8 image."""
     image = np.asarray(image)
+    code = _gray_code(image)
+    if code is not None:
+        return cv2.cvtColor(image, code)
+    return image[:, :, 0] if image.ndim == 3 else image
+
+
+_GRAY_FROM = {3: cv2.COLOR_BGR2GRAY, 4: cv2.COLOR_BGRA2GRAY}  # cvtColor codes by channel count
+
+
+def _gray_code(image: np.ndarray) -> int | None:
+    """The ``cv2.cvtColor`` code that turns ``image`` gray (None: it is gray); ValueError for other layouts."""
     if image.dtype != np.uint8:
         raise ValueError(f"image must be uint8, got {image.dtype}")
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    if image.ndim == 2:
-        return image
-    if image.ndim == 3 and image.shape[2] == 3:
-        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    if image.ndim == 3 and image.shape[2] == 4:
-        return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+    if image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 1):
+        return None
+    if image.ndim == 3 and image.shape[2] in _GRAY_FROM:
+        return _GRAY_FROM[image.shape[2]]
     raise ValueError(f"image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {image.shape}")
+
+
+# Side k of a quadrilateral runs from corner k to corner _NEXT[k]; corner k joins sides _PREV[k] and k.
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
+_FLIP_Y = np.array([1.0, -1.0])  # (x, y) → (y, -x) after swapping the axes: a quarter turn
 
 
 def refine_corners(image: np.ndarray, corners_px, *, search_px: float = 2.5, samples_per_side: int = 6,
@@ -169,44 +183,89 @@ def refine_corners(image: np.ndarray, corners_px, *, search_px: float = 2.5, sam
     refined : (N,) bool
     """
     corners = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
-    n = len(corners)
-    if n == 0:
+    if len(corners) == 0:
         return corners.copy(), np.zeros(0, bool)
-    start, end = corners, np.roll(corners, -1, axis=1)  # side k runs from corner k to corner k + 1
-    direction = end - start
-    length = np.linalg.norm(direction, axis=2, keepdims=True).clip(1e-9)
-    direction = direction / length
-    clockwise = _signed_area(corners) > 0  # image y points down: a clockwise quad has positive area here
-    outward = np.stack([direction[..., 1], -direction[..., 0]], axis=-1) * np.where(clockwise, 1.0, -1.0)[:, None, None]
-    fractions = np.linspace(0.15, 0.85, samples_per_side)
-    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (n,))
-    steps = 2 * max(5, int(np.ceil(2 * search.max())))
-    unit_offsets = np.linspace(-1.0, 1.0, steps + 1)
-    offsets = search[:, None] * unit_offsets  # (N, K)
-    points = start[:, :, None, :] + (end - start)[:, :, None, :] * fractions[None, None, :, None]  # (N, 4, S, 2)
-    profile_xy = points[..., None, :] + outward[:, :, None, None, :] * offsets[:, None, None, :, None]
-    values = sample_gray(image, profile_xy, border=cv2.BORDER_REPLICATE)
-    low, high = values.min(axis=-1), values.max(axis=-1)
-    level = 0.5 * (low + high)
+    search = np.broadcast_to(np.asarray(search_px, dtype=np.float64), (len(corners),))
+    refined, good, _ = _refine(image, corners, search, samples_per_side, min_contrast)
+    return refined, good
+
+
+@dataclass(frozen=True)
+class _Profiles:
+    """Where the intensity profiles of :func:`refine_corners` are taken, for one number of steps."""
+
+    fractions: np.ndarray  # (S,) along each side
+    offsets: np.ndarray  # (K,) across it, in units of the search length, -1 … 1
+    before: np.ndarray  # (K,) offsets[k - 1] (NaN for k = 0)
+    index: np.ndarray  # (K,) 0 … K - 1
+
+
+@functools.lru_cache(maxsize=16)
+def _profiles(samples_per_side: int, steps: int) -> _Profiles:
+    offsets = np.linspace(-1.0, 1.0, steps + 1)
+    profiles = _Profiles(np.linspace(0.15, 0.85, samples_per_side), offsets, np.concatenate([[np.nan], offsets[:-1]]),
+                         np.arange(steps + 1))
+    for array in vars(profiles).values():
+        array.setflags(write=False)
+    return profiles
+
+
+def _sides(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Corners (2, N, 4) with x and y first (C order keeps numpy's loops long), the side vectors (2, N, 4) from
+    corner k to corner k + 1 and their lengths (N, 4)."""
+    xy = np.ascontiguousarray(corners.transpose(2, 0, 1))
+    side = xy[:, :, _NEXT] - xy
+    return xy, side, np.sqrt((side * side).sum(axis=0))
+
+
+def _refine(image: np.ndarray, corners: np.ndarray, search: np.ndarray, samples_per_side: int,
+            min_contrast: float, sides=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`refine_corners` on (N ≥ 1, 4, 2) float64 corners and (N,) float64 ``search``; ``sides`` is
+    :func:`_sides` of the corners if the caller has it. Also returns how far each refined corner is from its
+    input (N, 4) (NaN where the edges do not meet).
+
+    It runs on every tracked marker of every frame, so it is written for few numpy calls on few arrays: x and y
+    stacked on the first axis, profiles ordered (place along the side, marker, side) so that the line fits reduce
+    over a leading axis, the sample positions computed straight into the float32 maps of a single ``cv2.remap``,
+    the grey levels compared as integers.
+    """
+    n, per_side = len(corners), samples_per_side
+    xy, side, length = _sides(corners) if sides is None else sides
+    # Image y points down: a clockwise quad has positive area, Σ x dy - Σ y dx > 0, and outward normals (dy, -dx).
+    area = (xy * side[::-1]).sum(axis=2)
+    signed_length = np.where(area[0] > area[1], 1.0, -1.0)[:, None] * np.maximum(length, 1e-9)
+    outward = side[::-1] / (signed_length * _FLIP_Y[:, None, None])  # (2, N, 4) unit normals
+    steps = 2 * max(5, math.ceil(2 * float(search.max())))
+    count = steps + 1
+    grid = _profiles(per_side, steps)
+    centres = xy[:, None] + side[:, None] * grid.fractions[:, None, None]  # (2, S, N, 4): where profiles cross
+    maps = np.empty((2, per_side, n, 4, count), np.float32)  # along each profile, profile after profile
+    np.add(centres[..., None], (outward[..., None] * (search[:, None] * grid.offsets)[:, None])[:, None], out=maps)
+    along = _samples(image, maps[0].reshape(1, -1), maps[1].reshape(1, -1), cv2.BORDER_REPLICATE).reshape(-1, count)
+    across = np.ascontiguousarray(along.T)  # (K, S·N·4): numpy reduces fast over a leading axis
+    low, high = across.min(axis=0), across.max(axis=0)
+    level2 = low + high.astype(np.int16)  # twice the half level
     # First crossing of the half level going outwards from the darkest sample: black border to white margin.
-    darkest = values.argmin(axis=-1)
-    k = np.arange(steps + 1)
-    above = (values >= level[..., None]) & (k > darkest[..., None])
-    crossing = np.where(above.any(axis=-1), above.argmax(axis=-1), 0)
-    ok = (high - low >= min_contrast) & (crossing > 0)
-    i1 = np.clip(crossing, 1, steps)
-    v0 = np.take_along_axis(values, (i1 - 1)[..., None], axis=-1)[..., 0]
-    v1 = np.take_along_axis(values, i1[..., None], axis=-1)[..., 0]
-    t = np.clip((level - v0) / np.where(v1 > v0, v1 - v0, 1.0), 0.0, 1.0)
-    shift = (unit_offsets[i1 - 1] + t * (unit_offsets[1] - unit_offsets[0])) * search[:, None, None]
-    edge_points = points + outward[:, :, None, :] * shift[..., None]  # (N, 4, S, 2)
-    lines, fitted = _fit_lines(edge_points, ok)
-    # Corner k joins side k - 1 (ending at it) and side k (starting from it).
-    refined_corners = _intersect(np.roll(lines, 1, axis=1), lines)
-    good = np.all(fitted, axis=1) & np.all(np.isfinite(refined_corners), axis=(1, 2))
-    # Each edge may move by up to search_px across itself, so a corner by up to about twice that.
-    good &= np.all(np.linalg.norm(refined_corners - corners, axis=2) <= 2 * search[:, None], axis=1)
-    return np.where(good[:, None, None], refined_corners, corners), good
+    darkest = (along == low[:, None]).argmax(axis=1)  # the first of the darkest
+    above = along >= ((level2 + 1) >> 1).astype(np.uint8)[:, None]
+    above &= grid.index > darkest[:, None]
+    crossing = above.argmax(axis=1)  # 0: none (no sample up to the darkest is past it)
+    ok = (crossing > 0) & (high - low >= min_contrast)
+    i1 = np.maximum(crossing, 1)
+    at = np.arange(0, along.size, count) + i1  # into the flat (S·N·4, K) values
+    v0, v1 = along.ravel()[at - 1].astype(np.float64), along.ravel()[at].astype(np.float64)
+    # Where a crossing was found, v0 < half level <= v1: t lies in (0, 1]. Elsewhere t only has to be finite.
+    t = (0.5 * level2 - v0) / np.maximum(v1 - v0, 1.0)
+    shift = (grid.before[i1] + t * (grid.offsets[1] - grid.offsets[0])).reshape(per_side, n, 4) * search[:, None]
+    edges = centres + outward[:, None] * shift  # (2, S, N, 4)
+    lines, fitted = _fit_lines(edges.reshape(2, per_side, -1), ok.reshape(per_side, -1))
+    lines = lines.reshape(3, n, 4)
+    refined = _intersect(lines[:, :, _PREV], lines)  # corner k joins side k - 1 and side k
+    moved = refined - corners
+    distance = np.sqrt((moved * moved).sum(axis=2))
+    # Each edge may move by up to search_px across itself, so a corner by up to about twice that (NaN fails too).
+    good = (fitted.reshape(n, 4) & (distance <= 2 * search[:, None])).all(axis=1)
+    return np.where(good[:, None, None], refined, corners), good, distance
 
 
 def sample_gray(image: np.ndarray, xy, *, border: int = cv2.BORDER_CONSTANT) -> np.ndarray:
@@ -217,43 +276,80 @@ def sample_gray(image: np.ndarray, xy, *, border: int = cv2.BORDER_CONSTANT) -> 
     """
     xy = np.asarray(xy)
     flat = xy.reshape(-1, 2).astype(np.float32)
-    values = cv2.remap(image, flat[:, 0].reshape(1, -1), flat[:, 1].reshape(1, -1), cv2.INTER_LINEAR,
-                       borderMode=border, borderValue=0)
-    if values.ndim == 3:  # (1, P, C): the samples as a one-row image
-        values = to_gray(values)
+    values = _samples(image, flat[:, 0].reshape(1, -1), flat[:, 1].reshape(1, -1), border)
     return values.astype(np.float64).reshape(xy.shape[:-1])
 
 
-def _signed_area(quads: np.ndarray) -> np.ndarray:
-    x, y = quads[..., 0], quads[..., 1]
-    return 0.5 * np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
+def _samples(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, border: int) -> np.ndarray:
+    """Bilinear grey levels (P,) uint8 at the points of the (1, P) float32 maps."""
+    values = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=border, borderValue=0)
+    if values.ndim == 3:  # (1, P, C): the samples as a one-row image
+        code = _GRAY_FROM.get(values.shape[2])
+        values = to_gray(values) if code is None else cv2.cvtColor(values, code)
+    return values.reshape(-1)
 
 
-def _fit_lines(points: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Total-least-squares lines ``(a, b, c)``, ``a x + b y = c`` with ``a² + b² = 1``, through the ok points of each
-    side, refitted once without points more than 0.5 px off; (N, 4, 3) and whether each side had 3 points."""
-    x, y = points[..., 0], points[..., 1]
-    weights = ok.astype(np.float64)
-    for _ in range(2):
-        count = weights.sum(axis=-1).clip(1e-12)
-        mx, my = (weights * x).sum(axis=-1) / count, (weights * y).sum(axis=-1) / count
-        dx, dy = x - mx[..., None], y - my[..., None]
-        sxx, syy, sxy = (weights * dx * dx).sum(-1), (weights * dy * dy).sum(-1), (weights * dx * dy).sum(-1)
-        # The line runs along the scatter's major axis; its normal is the minor one.
-        angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-        a, b = -np.sin(angle), np.cos(angle)
-        distance = np.abs(a[..., None] * dx + b[..., None] * dy)
-        weights = (ok & (distance <= 0.5)).astype(np.float64)
-    return np.stack([a, b, a * mx + b * my], axis=-1), weights.sum(axis=-1) >= 3
+def _fit_lines(xy: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Total-least-squares lines ``a x + b y = c`` with ``a² + b² = 1`` through the ok points of each side, refitted
+    once without points more than 0.5 px off.
+
+    Parameters
+    ----------
+    xy : (2, S, L) float64
+        The points of L sides, S each.
+    ok : (S, L) bool
+
+    Returns
+    -------
+    lines : (3, L) float64
+        ``a, b, c``.
+    fitted : (L,) bool
+        Whether the side kept 3 points.
+    """
+    if ok.all():
+        lines, residual = _fit_once(xy, None)
+        if np.abs(residual).max() <= 0.5:  # a refit would give the same lines
+            return lines, np.full(xy.shape[2], xy.shape[1] >= 3)
+        kept = np.abs(residual) <= 0.5
+    else:
+        lines, residual = _fit_once(xy, ok)
+        kept = ok & (np.abs(residual) <= 0.5)
+        if np.count_nonzero(kept) == np.count_nonzero(ok):  # kept ⊆ ok: a refit would give the same lines
+            return lines, np.count_nonzero(ok, axis=0) >= 3
+    lines, residual = _fit_once(xy, kept)
+    return lines, np.count_nonzero(ok & (np.abs(residual) <= 0.5), axis=0) >= 3
+
+
+def _fit_once(xy: np.ndarray, used: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Lines (3, L) through the ``used`` points (None: all) and the signed distances (S, L) of all points."""
+    if used is None:  # weights of 1 would change none of the sums below
+        mean = xy.sum(axis=1) / xy.shape[1]  # (2, L)
+        d = xy - mean[:, None]
+        moments = (d[:, None] * d).sum(axis=2)  # (2, 2, L): sxx, sxy / syx, syy
+    else:
+        weights = used.astype(np.float64)
+        mean = (weights * xy).sum(axis=1) / np.maximum(weights.sum(axis=0), 1e-12)
+        d = xy - mean[:, None]
+        moments = ((weights * d)[:, None] * d).sum(axis=2)
+    # The line runs along the scatter's major axis; its normal is the minor one.
+    angle = 0.5 * np.arctan2(2.0 * moments[0, 1], moments[0, 0] - moments[1, 1])
+    lines = np.empty((3, len(angle)))
+    a, b, c = lines
+    np.negative(np.sin(angle), out=a)
+    np.cos(angle, out=b)
+    np.add(a * mean[0], b * mean[1], out=c)
+    return lines, a * d[0] + b * d[1]
 
 
 def _intersect(line_a: np.ndarray, line_b: np.ndarray) -> np.ndarray:
-    A = np.stack([line_a[..., :2], line_b[..., :2]], axis=-2)  # (..., 2, 2)
-    c = np.stack([line_a[..., 2], line_b[..., 2]], axis=-1)
-    det = np.linalg.det(A)
-    safe = np.abs(det) > 1e-9
-    A = np.where(safe[..., None, None], A, np.eye(2))
-    return np.where(safe[..., None], np.linalg.solve(A, c[..., None])[..., 0], np.nan)
+    """Points (…, 2) where lines (3, …) ``a x + b y = c`` meet, by Cramer's rule (NaN where near parallel)."""
+    (a1, b1, c1), (a2, b2, c2) = line_a, line_b
+    det = a1 * b2 - b1 * a2
+    det = np.where(np.abs(det) > 1e-9, det, np.nan)
+    points = np.empty(det.shape + (2,))
+    np.divide(c1 * b2 - b1 * c2, det, out=points[..., 0])
+    np.divide(a1 * c2 - c1 * a2, det, out=points[..., 1])
+    return points
 
 
 def _unpack(corners, ids) -> tuple[np.ndarray, np.ndarray]:
@@ -449,14 +545,42 @@ def verify_markers(image: np.ndarray, ids, corners_px, codes: np.ndarray, *, min
     corners = np.asarray(corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
     if len(ids) == 0:
         return np.zeros(0, bool)
-    cells = codes.shape[1]
-    known = (ids >= 0) & (ids < len(codes)) & np.all(np.isfinite(corners), axis=(1, 2))
-    points = quad_lattice(cells) @ np.where(known[:, None, None], corners, -1e6)
-    values = sample_gray(image, points).reshape(len(ids), cells, cells)
-    expected = codes[np.where(known, ids, 0)]
-    white = np.where(expected, values, 0.0).sum(axis=(1, 2)) / expected.sum(axis=(1, 2))
-    black = np.where(~expected, values, 0.0).sum(axis=(1, 2)) / (~expected).sum(axis=(1, 2))
-    errors = np.sum((values > 0.5 * (white + black)[:, None, None]) != expected, axis=(1, 2))
+    finite = np.isfinite(corners).reshape(len(ids), 8).all(axis=1)
+    if not finite.all():
+        corners = np.where(finite[:, None, None], corners, -1e6)  # sampled outside the image: fails
+    return finite & _verify(image, ids, corners, _Codebook.of(codes), min_contrast, max_bit_errors)
+
+
+@dataclass(frozen=True)
+class _Codebook:
+    """A dictionary's codes as :func:`verify_markers` uses them."""
+
+    cells: int
+    white: np.ndarray  # (K, cells²) bool, row by row
+    counts: np.ndarray  # (K, 2) float64: white cells, black cells
+
+    @classmethod
+    def of(cls, codes: np.ndarray) -> "_Codebook":
+        white = np.asarray(codes, dtype=bool).reshape(len(codes), -1)
+        count = white.sum(axis=1)
+        return cls(codes.shape[1], white, np.column_stack([count, white.shape[1] - count]).astype(np.float64))
+
+
+def _verify(image: np.ndarray, ids: np.ndarray, corners: np.ndarray, book: _Codebook, min_contrast: float,
+            max_bit_errors: int) -> np.ndarray:
+    """:func:`verify_markers` on (N ≥ 1,) int64 ids and (N, 4, 2) finite float64 corners."""
+    n = len(ids)
+    known = ids.view(np.uint64) < len(book.white)  # negative ids wrap around to huge ones
+    if not known.all():
+        ids = np.where(known, ids, 0)
+    points = (quad_lattice(book.cells) @ corners).transpose(2, 0, 1).astype(np.float32, order="C")  # (2, N, C²)
+    values = _samples(image, points[0].reshape(1, -1), points[1].reshape(1, -1), cv2.BORDER_CONSTANT).reshape(n, -1)
+    expected = book.white[ids]
+    # Sums of grey levels are integers: exact in any order.
+    white_sum = (values * expected).sum(axis=1)
+    counts = book.counts[ids]
+    white, black = white_sum / counts[:, 0], (values.sum(axis=1) - white_sum) / counts[:, 1]
+    errors = np.count_nonzero((values > 0.5 * (white + black)[:, None]) != expected, axis=1)
     return known & (white - black >= min_contrast) & (errors <= max_bit_errors)
 
 
@@ -539,6 +663,7 @@ class _TrackState:
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # last seen markers…
     corners_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))  # …where…
     age: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # …and how many frames ago
+    centres_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # the corners' means
     tile: int = 0
     calls: int = 0
 
@@ -571,6 +696,8 @@ class TrackingMarkerDetector:
         self.params = params
         self.detector = make_aruco_detector(dictionary, detector_parameters)
         self.codes = dictionary_codes(self.detector.getDictionary())
+        self._codebook = _Codebook.of(self.codes)
+        self._distorted = intrinsics.has_distortion
         self._cells = self.codes.shape[1]
         # Regions are small: keep the full frame's minimum marker perimeter in pixels, not relative to the region,
         # so they neither find smaller markers than a full scan would nor chase tiny candidates.
@@ -604,13 +731,13 @@ class TrackingMarkerDetector:
             expected too.
         """
         image = np.asarray(image)
-        to_gray(image[:1, :1])  # checks dtype and channels without converting the whole frame
+        _gray_code(image)  # checks dtype and channels without converting the whole frame
         self.intrinsics.check_image(image)
         ids, corners, expected_count = self._expected(expected_ids, expected_corners_px)
         if len(ids) == 0:
             return self._remember(self._full_frame(image))
         found_ids, found_corners, lost = self._track(image, ids, corners)
-        if np.any(lost):
+        if lost.any():
             boxes = regions_around(corners[lost], self.intrinsics.size, padding_px=self.params.padding_px,
                                    padding_fraction=self.params.padding_fraction)
             more_ids, more_corners = self._detect(image, boxes)
@@ -620,8 +747,7 @@ class TrackingMarkerDetector:
         if len(found_ids) == 0 or len(found_ids) < self.params.min_found_fraction * expected_count:
             return self._remember(self._full_frame(image))
         found_ids, found_corners = self._add_discoveries(image, found_ids, found_corners)
-        return self._remember(MarkerDetections.from_corners(found_ids, found_corners, self.intrinsics,
-                                                            full_frame=False))
+        return self._remember(self._tracked(found_ids, found_corners))
 
     # --- steps -------------------------------------------------------------------------------------
 
@@ -633,23 +759,31 @@ class TrackingMarkerDetector:
         else:
             ids = np.asarray(expected_ids, dtype=np.int64).reshape(-1)
             corners = np.asarray(expected_corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
-            keep = np.all(np.isfinite(corners), axis=(1, 2))
-            ids, corners = ids[keep], corners[keep]
+            finite = np.isfinite(corners)
+            if not finite.all():
+                keep = finite.reshape(len(ids), 8).all(axis=1)
+                ids, corners = ids[keep], corners[keep]
+        state = self._state
+        if len(state.ids) == 0:
+            return ids, corners, len(ids)
         given = set(ids.tolist())
-        remembered = np.array([i not in given for i in self._state.ids.tolist()], dtype=bool)
-        count = len(ids) + np.count_nonzero(remembered & (self._state.age == 0))
-        return (np.concatenate([ids, self._state.ids[remembered]]),
-                np.concatenate([corners, self._state.corners_px[remembered]]), int(count))
+        remembered = np.array([i not in given for i in state.ids.tolist()], dtype=bool)
+        count = len(ids) + int(np.count_nonzero(remembered & (state.age == 0)))
+        if not remembered.any():
+            return ids, corners, count
+        return (np.concatenate([ids, state.ids[remembered]]),
+                np.concatenate([corners, state.corners_px[remembered]]), count)
 
     def _track(self, image, ids, corners):
-        cell_px = np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=2).min(axis=1) / self._cells
-        search = np.clip(0.9 * cell_px, 1.5, self.params.track_search_px)
-        tracked, ok = refine_corners(image, corners, search_px=search)
+        sides = _sides(corners)
+        search = np.minimum(np.maximum(0.9 * (sides[2].min(axis=1) / self._cells), 1.5), self.params.track_search_px)
+        tracked, ok, moved = _refine(image, corners, search, 6, 20.0, sides)
         # Profiles taken across a badly predicted edge measure it less well: measure again where it moved.
-        again = ok & (np.linalg.norm(tracked - corners, axis=2).max(axis=1) > 1.0)
-        if np.any(again):
-            tracked[again], ok[again] = refine_corners(image, tracked[again])
-        verified = ok & verify_markers(image, ids, tracked, self.codes)
+        again = ok & (moved.max(axis=1) > 1.0)
+        if again.any():
+            tracked[again], ok[again], _ = _refine(image, tracked[again], np.full(np.count_nonzero(again), 2.5), 6,
+                                                   20.0)
+        verified = ok & _verify(image, ids, tracked, self._codebook, 30.0, 0)
         return ids[verified], tracked[verified], ~verified
 
     def _detect(self, image: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -661,6 +795,13 @@ class TrackingMarkerDetector:
         parameters.minMarkerPerimeterRate = self._min_perimeter_px / _mosaic_width(boxes[:, 2:] - boxes[:, :2])
         self._region_detector.setDetectorParameters(parameters)
         return detect_markers_in_regions(image, self._region_detector, boxes, refine=self.params.refine_corners)
+
+    def _tracked(self, ids: np.ndarray, corners: np.ndarray) -> MarkerDetections:
+        """:meth:`MarkerDetections.from_corners` for (N,) int64 ids and (N, 4, 2) float64 corners of this camera."""
+        if self._distorted and len(ids):
+            undistorted = _undistort_points(corners.reshape(-1, 1, 2), self.intrinsics.K, self.intrinsics.D)
+            return MarkerDetections(ids, corners, undistorted.reshape(-1, 4, 2), full_frame=False)
+        return MarkerDetections(ids, corners, corners.copy(), full_frame=False)
 
     def _full_frame(self, image: np.ndarray) -> MarkerDetections:
         self._state.tile = 0
@@ -677,18 +818,18 @@ class TrackingMarkerDetector:
         row, col = divmod(tile, cols)
         # Tiles reach into their neighbours below and to the right by more than the largest marker seen, so every
         # marker lies whole inside one of them.
-        overlap = int(np.ceil(max(32.0, 1.5 * float(np.ptp(corners, axis=1).max(initial=0.0)))))
+        overlap = math.ceil(max(32.0, 1.5 * float((corners.max(axis=1) - corners.min(axis=1)).max(initial=0.0))))
         x0, y0 = col * width // cols, row * height // rows
         x1, y1 = min(width, (col + 1) * width // cols + overlap), min(height, (row + 1) * height // rows + overlap)
         scale = self.params.discovery_scale
         crop = to_gray(image[y0:y1, x0:x1])
         crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else crop.copy()
         # Markers already found are painted over: the detector would only find them again.
-        for quad in corners:
-            centre = quad.mean(axis=0)
-            grown = np.rint((centre + 1.3 * (quad - centre) - (x0, y0) + 0.5) * scale - 0.5).astype(np.int32)
-            if np.all(grown.max(axis=0) >= 0) and np.all(grown.min(axis=0) < crop.shape[::-1]):
-                cv2.fillConvexPoly(crop, grown, 255)
+        centres = corners.mean(axis=1, keepdims=True)
+        grown = np.rint((centres + 1.3 * (corners - centres) - (x0, y0) + 0.5) * scale - 0.5).astype(np.int32)
+        inside = (grown.max(axis=1) >= 0).all(axis=1) & (grown.min(axis=1) < crop.shape[::-1]).all(axis=1)
+        for quad in grown[inside]:
+            cv2.fillConvexPoly(crop, quad, 255)
         parameters = self._discovery_detector.getDetectorParameters()
         parameters.minMarkerPerimeterRate = self._min_perimeter_px * scale / max(crop.shape)
         self._discovery_detector.setDetectorParameters(parameters)
@@ -700,15 +841,19 @@ class TrackingMarkerDetector:
         new = ~_near_any(found_corners, corners)
         found_ids, found_corners = found_ids[new], found_corners[new]
         if self.params.refine_corners and len(found_ids):
-            found_corners, _ = refine_corners(image, found_corners, search_px=max(2.5, 1.0 / scale))
+            found_corners = _refine(image, found_corners, np.full(len(found_ids), max(2.5, 1.0 / scale)), 6, 20.0)[0]
         return np.concatenate([ids, found_ids]), np.concatenate([corners, found_corners])
 
     def _remember(self, detections: MarkerDetections) -> MarkerDetections:
         state = self._state
-        missing = ~_near_any(state.corners_px, detections.corners_px) & (state.age < self.params.memory_frames)
+        centres = detections.corners_px.sum(axis=1) / 4  # the mean, without np.mean's overhead
+        missing = state.age < self.params.memory_frames
+        if len(centres) and missing.any():
+            missing &= ~_near(state.centres_px, centres, _extent(detections.corners_px))
         state.ids = np.concatenate([detections.ids, state.ids[missing]])
         state.corners_px = np.concatenate([detections.corners_px, state.corners_px[missing]])
-        state.age = np.concatenate([np.zeros(len(detections), np.int64), state.age[missing] + 1])
+        state.centres_px = np.concatenate([centres, state.centres_px[missing]])
+        state.age = np.concatenate([np.zeros(len(centres), np.int64), state.age[missing] + 1])
         return detections
 
 
@@ -716,6 +861,15 @@ def _near_any(quads: np.ndarray, others: np.ndarray) -> np.ndarray:
     """For each quad, does its centre lie within half a side of the centre of one of ``others``?"""
     if len(quads) == 0 or len(others) == 0:
         return np.zeros(len(quads), bool)
-    sides = np.ptp(others, axis=1).max(axis=1)
-    distance = np.linalg.norm(quads.mean(axis=1)[:, None] - others.mean(axis=1)[None], axis=2)
-    return np.any(distance < 0.5 * sides[None], axis=1)
+    return _near(quads.mean(axis=1), others.mean(axis=1), _extent(others))
+
+
+def _extent(quads: np.ndarray) -> np.ndarray:
+    """The larger side (M,) of each quad's (M, 4, 2) bounding box."""
+    return (quads.max(axis=1) - quads.min(axis=1)).max(axis=1)
+
+
+def _near(centres: np.ndarray, other_centres: np.ndarray, other_extents: np.ndarray) -> np.ndarray:
+    """:func:`_near_any` from the quads' centres (N, 2) and the others' centres (M, 2) and extents (M,)."""
+    d = centres[:, None] - other_centres
+    return (np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2) < 0.5 * other_extents).any(axis=1)

@@ -32,6 +32,7 @@ whose radius grows with distance (``cone_half_angle_deg``) keeps the same angula
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import NamedTuple
@@ -148,21 +149,19 @@ def pixel_rays(intrinsics: CameraIntrinsics) -> np.ndarray:
 
 
 class _RayPlanes(NamedTuple):
-    """The pixel rays as float32 planes, for the box prefilter."""
+    """The pixel rays as float32 planes, for the window prefilter."""
 
     x: np.ndarray  #: (H, W) float32, ray x (z = 1)
     y: np.ndarray  #: (H, W) float32
-    norm2: np.ndarray  #: (H, W) float32, |ray|²
     max_norm: float  #: the largest |ray| in the image
 
 
 @lru_cache(maxsize=8)
 def _ray_planes(intrinsics: CameraIntrinsics) -> _RayPlanes:
     rays = pixel_rays(intrinsics)
-    norm2 = np.einsum("hwk,hwk->hw", rays, rays)
-    planes = _RayPlanes(rays[..., 0].astype(np.float32), rays[..., 1].astype(np.float32), norm2.astype(np.float32),
-                        float(np.sqrt(norm2.max())))
-    for plane in planes[:3]:
+    planes = _RayPlanes(rays[..., 0].astype(np.float32), rays[..., 1].astype(np.float32),
+                        float(np.sqrt(np.einsum("hwk,hwk->hw", rays, rays).max())))
+    for plane in planes[:2]:
         plane.setflags(write=False)
     return planes
 
@@ -189,6 +188,30 @@ def _range_samples(min_range_m: float, max_range_m: float) -> np.ndarray:
     return s
 
 
+class _DiscConstants(NamedTuple):
+    """What the band's discs need that does not depend on the ray."""
+
+    s: np.ndarray  #: (64,) the range samples
+    radius_px_z: np.ndarray  #: (64,) disc radius (px) times depth (m), before the 2 px margin
+    distorted: bool  #: project through the lens model
+    K: np.ndarray
+    D: np.ndarray
+
+
+@lru_cache(maxsize=16)
+def _disc_constants(intrinsics: CameraIntrinsics, params: IntersectionParams) -> _DiscConstants:
+    s = _range_samples(params.min_range_m, params.max_range_m)
+    # A point r from the ray images at most ~f·r/z from the ray's image; the margin covers obliquity
+    # towards the image corners and lens distortion.
+    radius_px_z = 1.25 * params.radius_at(s) * max(intrinsics.fx, intrinsics.fy)
+    radius_px_z.setflags(write=False)
+    return _DiscConstants(s, radius_px_z, intrinsics.has_distortion, intrinsics.K, intrinsics.D)
+
+
+_ORIGIN = np.zeros(3)
+_ORIGIN.setflags(write=False)
+
+
 class _Band(NamedTuple):
     """The band around the ray's image: discs at samples along the ray, joined by thick lines."""
 
@@ -200,31 +223,34 @@ class _Band(NamedTuple):
 
 def _band_discs(ray: GazeRay, intrinsics: CameraIntrinsics, params: IntersectionParams) -> _Band | None:
     """The band's discs, or None when the ray's useful range is not in view."""
-    s = _range_samples(params.min_range_m, params.max_range_m)
-    points = ray.origin_m + s[:, None] * ray.direction
-    in_front = points[:, 2] > 0.05
-    if not np.any(in_front):
+    constants = _disc_constants(intrinsics, params)
+    points = ray.origin_m + constants.s[:, None] * ray.direction
+    index = np.flatnonzero(points[:, 2] > 0.05)
+    if len(index) == 0:
         return None
-    index = np.flatnonzero(in_front)
-    s, points = s[in_front], points[in_front]
-    pixels = intrinsics.project(points)
-    # A point r from the ray images at most ~f·r/z from the ray's image; the margin covers obliquity
-    # towards the image corners and lens distortion.
-    radius_px = 1.25 * params.radius_at(s) * max(intrinsics.fx, intrinsics.fy) / points[:, 2] + 2.0
+    radius_px_z = constants.radius_px_z
+    if len(index) < len(points):
+        points, radius_px_z = points[index], radius_px_z[index]
+    if constants.distorted:  # CameraIntrinsics.project's call for points in front, as all these are
+        pixels = cv2.projectPoints(points.reshape(-1, 1, 3), _ORIGIN, _ORIGIN, constants.K, constants.D)[0]
+        pixels = pixels.reshape(-1, 2)
+    else:
+        pixels = intrinsics.project(points)
+    radius_px = radius_px_z / points[:, 2] + 2.0
     w, h = intrinsics.width, intrinsics.height
     visible = (
         np.isfinite(pixels).all(axis=1)
         & (pixels[:, 0] > -radius_px) & (pixels[:, 0] < w + radius_px)
         & (pixels[:, 1] > -radius_px) & (pixels[:, 1] < h + radius_px)
     )
-    if not np.any(visible):
-        return None
-    index, pixels, radius_px = index[visible], pixels[visible], radius_px[visible]
-    pad = int(np.ceil(radius_px.max())) + 2
-    x0 = max(int(np.floor(pixels[:, 0].min())) - pad, 0)
-    y0 = max(int(np.floor(pixels[:, 1].min())) - pad, 0)
-    x1 = min(int(np.ceil(pixels[:, 0].max())) + pad, w)
-    y1 = min(int(np.ceil(pixels[:, 1].max())) + pad, h)
+    if not visible.all():
+        if not visible.any():
+            return None
+        index, pixels, radius_px = index[visible], pixels[visible], radius_px[visible]
+    pad = math.ceil(radius_px.max()) + 2
+    (low_x, low_y), (high_x, high_y) = pixels.min(axis=0), pixels.max(axis=0)
+    x0, y0 = max(math.floor(low_x) - pad, 0), max(math.floor(low_y) - pad, 0)
+    x1, y1 = min(math.ceil(high_x) + pad, w), min(math.ceil(high_y) + pad, h)
     if x1 <= x0 or y1 <= y0:
         return None
     centres = np.round(pixels - (x0, y0)).astype(np.int32)
@@ -251,94 +277,137 @@ def _band_pixels(ray: GazeRay, intrinsics: CameraIntrinsics, params: Intersectio
 
 
 _U32 = 2.0**-24  # float32 unit roundoff
+_GRAZING_COS = np.cos(np.radians(85.0))
 
 
-def _box_candidates(depth: np.ndarray, band: _Band, ray: GazeRay, intrinsics: CameraIntrinsics,
-                    params: IntersectionParams, correction: DepthCorrection | None):
-    """Pixels of the band's box that may satisfy Eq. 5.1: a superset of those that do, row-major.
+def _scan_window(band: _Band) -> tuple:
+    """(x0, y0, x1, y1): the pixels the drawn band can cover, a sub-box of ``band.box``.
 
-    Float32 arithmetic on the box, with every threshold widened by a bound on its rounding error, so a point
-    that Eq. 5.1 keeps in float64 is never dropped here (the exact test follows on the few that pass).
+    cv2 draws the joining lines with round caps of radius ``r + 1`` at the two centres (``r`` the smaller disc
+    radius, thickness ``2r + 1``) and a polygon ``r + ½`` from the segment: nothing lies more than a pixel
+    outside the discs' bounding box; two more pixels of slack.
+    """
+    bx0, by0, bx1, by1 = band.box
+    low_x, low_y = (band.centres - band.radii[:, None]).min(axis=0)
+    high_x, high_y = (band.centres + band.radii[:, None]).max(axis=0)
+    return (max(bx0 + int(low_x) - 3, bx0), max(by0 + int(low_y) - 3, by0),
+            min(bx0 + int(high_x) + 4, bx1), min(by0 + int(high_y) + 4, by1))
+
+
+def _perpendicular_axes(d) -> tuple:
+    """Two unit vectors (3,) completing the unit vector ``d`` to an orthonormal frame: d × a, d × (d × a)."""
+    dx, dy, dz = (float(c) for c in d)
+    ax, ay, az = abs(dx), abs(dy), abs(dz)
+    # a: the axis least aligned with d, so the cross product is far from zero.
+    if ax <= ay and ax <= az:
+        e = (0.0, dz, -dy)
+    elif ay <= az:
+        e = (-dz, 0.0, dx)
+    else:
+        e = (dy, -dx, 0.0)
+    norm = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+    ex, ey, ez = e[0] / norm, e[1] / norm, e[2] / norm
+    return (ex, ey, ez), (dy * ez - dz * ey, dz * ex - dx * ez, dx * ey - dy * ex)
+
+
+def _window_candidates(depth: np.ndarray, window: tuple, ray: GazeRay, intrinsics: CameraIntrinsics,
+                       params: IntersectionParams, correction: DepthCorrection | None):
+    """Pixels of ``window`` that may satisfy Eq. 5.1: a superset of those that do, row-major.
+
+    Float32 arithmetic with every threshold widened by a bound on its rounding error, so a point that Eq. 5.1
+    keeps in float64 is never dropped here (the exact test follows on the few that pass).
 
     Returns
     -------
     (flat, raw) or None
-        ``flat`` (K,) int indices into the box (row-major), ``raw`` the box's depth (h, w), contiguous, in the
-        input dtype; None when no error bound can be given (infinite depth in the box).
+        ``flat`` (K,) int indices into the window (row-major); ``raw`` the window's depth (h, w), contiguous,
+        in the input dtype; None when no error bound can be given (infinite depth in the window).
     """
-    x0, y0, x1, y1 = band.box
+    x0, y0, x1, y1 = window
     raw = np.ascontiguousarray(depth[y0:y1, x0:x1])
-    measured = raw if raw.dtype == np.float32 else raw.astype(np.float32)
     identity = correction is None or correction.is_identity
-    if identity and raw.dtype == np.float32:
-        z, z_error = measured, 0.0  # the float64 depth is exactly the float32 one
-    else:
-        # |z32 - z64| for every valid depth in the box: Horner's bound, 2n roundings of relative size u on
-        # Σ|c_k| z^k, the coefficients' and the input's rounding to float32 (one more u each, the input's
-        # scaled by the derivative), all bounded with the box's largest depth m ≥ 1.
-        largest = float(np.fmax.reduce(measured, axis=None))
-        if not np.isfinite(largest):
-            return None
-        m = max(largest, 1.0)
-        coefficients = (1.0, 0.0) if identity else correction.coefficients
-        n = len(coefficients) - 1
-        z_error = 4 * (n + 1) * _U32 * sum((n - k + 1) * abs(c) * m ** (n - k) for k, c in enumerate(coefficients))
-        if identity:
-            z = measured
-        else:
-            z = np.full(measured.shape, np.float32(coefficients[0]))
-            for c in coefficients[1:]:
-                z *= measured
-                z += np.float32(c)
-    planes = _ray_planes(intrinsics)
-    x = planes.x[y0:y1, x0:x1]
-    y = planes.y[y0:y1, x0:x1]
-    o, d = ray.origin_m, ray.direction
-    # Error bounds for a point P = z·r that Eq. 5.1 keeps: |P| ≤ |o| + max range + radius =: L and its
-    # distance to the axis e ≤ radius. s = z (r·d) − o·d: float32 rounding ≤ ~8u·L·ρ (ρ = max |r|), depth
-    # error ≤ ρ·Δz. q = |P − o|² − s² = e²: rounding of terms up to L² ≤ ~30u·L²·ρ², and the depth error
-    # moves e² by 2e·(r·Δz) at most (its first-order change along the pixel's ray). Margins: 4x those.
-    r_bound = max(params.radius_m, params.max_radius_m)
-    rho = planes.max_norm
-    length = float(np.sqrt(o @ o)) + params.max_range_m + r_bound
-    ds = rho * z_error + 32 * _U32 * length * rho
-    dq = 2 * r_bound * rho * z_error + (rho * z_error) ** 2 + 128 * _U32 * (length * rho) ** 2
-    f32 = np.float32
     with np.errstate(over="ignore", invalid="ignore"):
-        along = x * f32(d[0])
-        along += y * f32(d[1])
-        along += f32(d[2])
-        s = z * along
-        s -= f32(o @ d)
-        twice = x * f32(2 * o[0])
-        twice += y * f32(2 * o[1])
-        twice += f32(2 * o[2])
-        q = z * planes.norm2[y0:y1, x0:x1]
-        q -= twice
-        q *= z
-        q += f32(o @ o)
-        q -= s * s
-        if params.mode == "cone":
-            limit = s + f32(ds)
-            limit *= f32(np.tan(np.radians(params.cone_half_angle_deg)))
-            np.minimum(np.maximum(limit, f32(params.radius_m), out=limit), f32(params.max_radius_m), out=limit)
-            limit *= limit
-            limit += f32(dq)
+        measured = raw if raw.dtype == np.float32 else raw.astype(np.float32)
+        if identity and raw.dtype == np.float32:
+            z, z_error = measured, 0.0  # the float64 depth is exactly the float32 one
         else:
-            limit = f32(params.radius_m**2 + dq)
-        near = q <= limit
-        near &= s >= f32(params.min_range_m - ds)
-        near &= s <= f32(params.max_range_m + ds)
+            # |z32 - z64| for every valid depth in the window: Horner's bound, 2n roundings of relative size u
+            # on Σ|c_k| z^k, the coefficients' and the input's rounding to float32 (one more u each, the
+            # input's scaled by the derivative), all bounded with the window's largest depth m ≥ 1.
+            largest = float(np.fmax.reduce(measured, axis=None))
+            if not np.isfinite(largest):
+                return None
+            m = max(largest, 1.0)
+            coefficients = (1.0, 0.0) if identity else correction.coefficients
+            n = len(coefficients) - 1
+            z_error = 4 * (n + 1) * _U32 * sum((n - k + 1) * abs(c) * m ** (n - k)
+                                                for k, c in enumerate(coefficients))
+            if identity:
+                z = measured
+            else:
+                z = np.full(measured.shape, np.float32(coefficients[0]))
+                for c in coefficients[1:]:
+                    z *= measured
+                    z += np.float32(c)
+        planes = _ray_planes(intrinsics)
+        x = planes.x[y0:y1, x0:x1]
+        y = planes.y[y0:y1, x0:x1]
+        o, d = ray.origin_m, ray.direction
+        # In the ray's frame (d, e1, e2): P − o = s·d + u1·e1 + u2·e2 for P = z·r, with s = z (r·d) − o·d and
+        # u_k = z (r·e_k) − o·e_k, so Eq. 5.1's distance is |(u1, u2)|. For a point Eq. 5.1 keeps,
+        # |P| ≤ |o| + max range + radius =: L; each of s, u_k is off by ≤ ρ·Δz (ρ = max |r|) from the depth
+        # error and ≤ 12u·L from rounding the rays, the frame and three float32 operations: margins with
+        # 16u·L·ρ, |(u1, u2)| off by √2 times that plus its own rounding.
+        e1, e2 = _perpendicular_axes(d)
+        r_bound = max(params.radius_m, params.max_radius_m)
+        rho = planes.max_norm
+        length = float(np.sqrt(o @ o)) + params.max_range_m + r_bound
+        ds = rho * z_error + 16 * _U32 * length * rho
+        d_distance = 2 * ds + 4 * _U32 * (length * rho + r_bound)
+        along = cv2.addWeighted(x, float(d[0]), y, float(d[1]), float(d[2]))  # r·d, from the strided planes
+        along *= z  # s + o·d
+        u1 = cv2.addWeighted(x, e1[0], y, e1[1], e1[2])
+        u1 *= z
+        u1 -= np.float32(o @ e1)
+        u2 = cv2.addWeighted(x, e2[0], y, e2[1], e2[2])
+        u2 *= z
+        u2 -= np.float32(o @ e2)
+        distance = cv2.magnitude(u1, u2)
+        od = float(o @ d)
+        if params.mode == "cone":  # radius_at(s + ds) + d_distance: the radius never shrinks with s
+            t = np.tan(np.radians(params.cone_half_angle_deg))
+            limit = along * np.float32(t)
+            limit += np.float32((ds - od) * t + d_distance)
+            np.clip(limit, np.float32(params.radius_m + d_distance), np.float32(params.max_radius_m + d_distance),
+                    out=limit)
+        else:
+            limit = np.float32(params.radius_m + d_distance)
+        near = distance <= limit
+        near &= along >= np.float32(params.min_range_m - ds + od)
+        near &= along <= np.float32(params.max_range_m + ds + od)
     return np.flatnonzero(near), raw
 
 
-def _in_discs(px: np.ndarray, py: np.ndarray, s: np.ndarray, band: _Band, params: IntersectionParams) -> bool:
-    """Whether every pixel (box coordinates) is inside one of the band's discs, hence in the band.
+def _box_in_a_disc(x0: int, y0: int, x1: int, y1: int, band: _Band) -> bool:
+    """Whether one of the band's discs holds the pixels [x0, x1] × [y0, y1] (``band.box`` coordinates).
 
     cv2.circle (filled, 8-connected) fills every pixel within ``radius`` of the centre (midpoint algorithm:
-    a row half-width shrinks only once x² + y² exceeds radius²); ``radius − 1`` leaves a pixel of slack.
-    Each pixel is tried against the disc drawn nearest its distance along the ray, then against all.
+    a row's half-width shrinks only once x² + y² exceeds radius²); ``radius − 1`` leaves a pixel of slack.
+    A disc holds a box when it holds the box's corner farthest from its centre.
     """
+    cx, cy, inner = band.centres[:, 0], band.centres[:, 1], band.radii - 1
+    far_x = np.maximum(np.abs(x0 - cx), np.abs(x1 - cx))
+    far_y = np.maximum(np.abs(y0 - cy), np.abs(y1 - cy))
+    return bool(np.any(far_x * far_x + far_y * far_y <= inner * inner))
+
+
+def _in_discs(px: np.ndarray, py: np.ndarray, s: np.ndarray, band: _Band, params: IntersectionParams) -> bool:
+    """Whether every pixel (``band.box`` coordinates) is inside one of the band's discs, hence in the band.
+
+    Each pixel is tried against the disc drawn nearest its distance ``s`` along the ray, then against all
+    (see :func:`_box_in_a_disc` for why a disc's pixels are in the band).
+    """
+    cx, cy, inner = band.centres[:, 0], band.centres[:, 1], band.radii - 1
     samples = _range_samples(params.min_range_m, params.max_range_m)
     per_step = (len(samples) - 1) / np.log(samples[-1] / samples[0])
     nearest = np.rint(np.log(np.maximum(s, samples[0]) / samples[0]) * per_step)
@@ -348,56 +417,56 @@ def _in_discs(px: np.ndarray, py: np.ndarray, s: np.ndarray, band: _Band, params
     disc = slot[nearest]
     drawn = disc >= 0
     disc[~drawn] = 0
-    dx = px - band.centres[disc, 0]
-    dy = py - band.centres[disc, 1]
-    r = band.radii[disc] - 1
-    inside = drawn & (dx * dx + dy * dy <= r * r)
+    dx, dy = px - cx[disc], py - cy[disc]
+    inside = drawn & (dx * dx + dy * dy <= inner[disc] ** 2)
     if inside.all():
         return True
-    rest = ~inside
-    dx = px[rest, None] - band.centres[None, :, 0]
-    dy = py[rest, None] - band.centres[None, :, 1]
-    r = band.radii - 1
-    return bool(np.all(np.any(dx * dx + dy * dy <= r * r, axis=1)))
+    dx, dy = px[~inside, None] - cx, py[~inside, None] - cy
+    return bool(np.all(np.any(dx * dx + dy * dy <= inner * inner, axis=1)))
 
 
 def _select_in_box(depth, band: _Band, ray: GazeRay, intrinsics: CameraIntrinsics, params: IntersectionParams,
                    correction: DepthCorrection | None):
-    """Eq. 5.1 on the band's pixels without drawing the band: (points, s, distance, keep) as the band gives them.
+    """Eq. 5.1 on the band's pixels without drawing the band: :func:`_equation_5_1` of the band's points.
 
     The prefilter's pixels keep their row-major order, the band's order, and go through the same float64
     arithmetic as the band's, so the selected points and every number computed from them are the band's own.
     Pixels outside the band must not be selected: each selected pixel is checked to lie in one of its discs.
     Returns a NoIntersection when the band has no valid depth, or None when the band must be drawn to decide.
     """
-    candidates = _box_candidates(depth, band, ray, intrinsics, params, correction)
+    window = _scan_window(band)
+    candidates = _window_candidates(depth, window, ray, intrinsics, params, correction)
     if candidates is None:
         return None
     flat, raw = candidates
-    x0, y0, x1, y1 = band.box
-    z = raw.reshape(-1)[flat].astype(np.float64)
+    wx0, wy0, wx1, _ = window
+    z = np.take(raw.reshape(-1), flat).astype(np.float64)
     valid = np.isfinite(z) & (z > 0)
     if not valid.all():
         flat, z = flat[valid], z[valid]
-    py, px = np.divmod(flat, x1 - x0)
+    py, px = np.divmod(flat, wx1 - wx0)
     if correction is not None:
         z = correction.apply(z)
-    linear = (py + y0) * intrinsics.width + (px + x0)
-    points = pixel_rays(intrinsics).reshape(-1, 3)[linear] * z[:, None]
-    s, distance, keep = _equation_5_1(ray, points, params)
+    linear = (py + wy0) * intrinsics.width + (px + wx0)
+    points = np.take(pixel_rays(intrinsics).reshape(-1, 3), linear, axis=0) * z[:, None]
+    s, distance, radius, keep = _equation_5_1(ray, points, params)
+    bx0, by0 = band.box[:2]
+    if len(flat) and _box_in_a_disc(int(px.min()) + wx0 - bx0, int(py[0]) + wy0 - by0,
+                                    int(px.max()) + wx0 - bx0, int(py[-1]) + wy0 - by0, band):
+        return points, s, distance, radius, keep  # every candidate is in the band (flat is row-major: py sorted)
     kept = np.flatnonzero(keep)
     if kept.size:
-        if not _in_discs(px[kept], py[kept], s[kept], band, params):
+        if not _in_discs(px[kept] + (wx0 - bx0), py[kept] + (wy0 - by0), s[kept], band, params):
             return None
-        return points, s, distance, keep
+        return points, s, distance, radius, keep
     # Nothing selected: is there valid depth in the band at all (the reasons differ)? A disc's centre is in it.
-    cx, cy = band.centres[:, 0], band.centres[:, 1]
-    in_box = (cx >= 0) & (cx < x1 - x0) & (cy >= 0) & (cy < y1 - y0)
-    if not np.any(in_box):
+    cx, cy = band.centres[:, 0] + (bx0 - wx0), band.centres[:, 1] + (by0 - wy0)
+    in_window = (cx >= 0) & (cx < raw.shape[1]) & (cy >= 0) & (cy < raw.shape[0])
+    if not np.any(in_window):
         return None
-    at_centres = raw[cy[in_box], cx[in_box]]
+    at_centres = raw[cy[in_window], cx[in_window]]
     if np.any(np.isfinite(at_centres) & (at_centres > 0)):
-        return points, s, distance, keep
+        return points, s, distance, radius, keep
     if not np.any(np.isfinite(raw) & (raw > 0)):
         return NoIntersection("no valid depth near the gaze ray")
     return None
@@ -427,30 +496,45 @@ def _fit_plane_in_depth(points: np.ndarray):
     return w / norm, residual
 
 
-def _curvature_rms(points, centroid, eigenvectors, normal) -> float:
-    """RMS of the quadratic part of the points' offsets from their plane (u, v = in-plane axes)."""
-    rel = points - centroid
-    u, v = rel @ eigenvectors[:, 2], rel @ eigenvectors[:, 1]
-    h = rel @ normal
-    scale = max(float(np.max(np.abs(u))), float(np.max(np.abs(v))), 1e-6)  # condition the 6x6 normal equations
-    u, v = u / scale, v / scale
-    Q = np.column_stack([np.ones_like(u), u, v, u * u, u * v, v * v])
+def _curvature_rms(centred: np.ndarray, eigenvectors, normal) -> float:
+    """RMS of the quadratic part of the points' offsets (N, 3) from their centroid (u, v = in-plane axes)."""
+    # Rows u, v, 1, u², uv, v², h: one Gram matrix holds the normal equations of h ≈ c·(u, v, 1, u², uv, v²)
+    # and the moments of the fitted quadratic part q = c[3:]·(u², uv, v²), its mean and mean square.
+    rows = np.empty((7, len(centred)))
+    np.matmul(np.stack([eigenvectors[:, 2], eigenvectors[:, 1]]), centred.T, out=rows[:2])
+    np.matmul(normal, centred.T, out=rows[6])
+    scale = max(float(np.abs(rows[:2]).max()), 1e-6)  # condition the 6x6 normal equations
+    rows[:2] /= scale
+    u, v = rows[0], rows[1]
+    rows[2] = 1.0
+    np.multiply(u, u, out=rows[3])
+    np.multiply(u, v, out=rows[4])
+    np.multiply(v, v, out=rows[5])
+    gram = cv2.mulTransposed(rows, False) / len(centred)  # rows·rowsᵀ, ~2x faster than BLAS for 7 rows
     try:
-        coefficients = np.linalg.solve(Q.T @ Q, Q.T @ h)
+        coefficients = np.linalg.solve(gram[:6, :6], gram[:6, 6])
     except np.linalg.LinAlgError:  # degenerate spread: the spread check reports it
         return 0.0
-    quadratic = Q[:, 3:] @ coefficients[3:]
-    return float(np.sqrt(np.mean((quadratic - quadratic.mean()) ** 2)))
+    quadratic = coefficients[3:]
+    mean = quadratic @ gram[2, 3:6]
+    return float(np.sqrt(max(quadratic @ gram[3:6, 3:6] @ quadratic - mean * mean, 0.0)))
 
 
 def _equation_5_1(ray: GazeRay, points: np.ndarray, params: IntersectionParams):
-    """(s, distance, keep) of candidate points (N, 3): distance along the ray, to it, and Eq. 5.1's selection."""
-    rel = points - ray.origin_m
-    s = rel @ ray.direction
-    # |p × g| / |g| with |g| = 1 (Eq. 5.1): distance of each point to the gaze line.
-    distance = np.linalg.norm(rel - s[:, None] * ray.direction, axis=1)
-    keep = (s >= params.min_range_m) & (s <= params.max_range_m) & (distance <= params.radius_at(s))
-    return s, distance, keep
+    """(s, distance, radius, keep) of candidate points (N, 3): distance along the ray, to it, the acceptance
+    radius there, and Eq. 5.1's selection."""
+    o, d = ray.origin_m, ray.direction
+    # points − o (the same subtraction, in C: numpy loops over rows of 3 one at a time).
+    rel = cv2.subtract(points.reshape(-1, 1, 3), (o[0], o[1], o[2], 0.0)).reshape(-1, 3) if len(points) else points - o
+    s = rel @ d
+    # |p × g| / |g| with |g| = 1 (Eq. 5.1): distance of each point to the gaze line. Component by component:
+    # the same sums as np.linalg.norm(rel - s[:, None] * d, axis=1), in the same order, without its (N, 3)
+    # temporaries.
+    ex, ey, ez = rel[:, 0] - s * d[0], rel[:, 1] - s * d[1], rel[:, 2] - s * d[2]
+    distance = np.sqrt(ex * ex + ey * ey + ez * ez)
+    radius = params.radius_at(s)
+    keep = (s >= params.min_range_m) & (s <= params.max_range_m) & (distance <= radius)
+    return s, distance, radius, keep
 
 
 def _select_and_fit(ray: GazeRay, points: np.ndarray, params: IntersectionParams) -> Intersection | NoIntersection:
@@ -458,33 +542,47 @@ def _select_and_fit(ray: GazeRay, points: np.ndarray, params: IntersectionParams
     return _fit_first_surface(ray, points, *_equation_5_1(ray, points, params), params)
 
 
-def _fit_first_surface(ray: GazeRay, points, s, distance, keep, params: IntersectionParams
+def _fit_first_surface(ray: GazeRay, points, s, distance, radius, keep, params: IntersectionParams
                        ) -> Intersection | NoIntersection:
-    """First surface, PCA normal and planarity of the points Eq. 5.1 keeps."""
-    if np.count_nonzero(keep) < params.min_points:
-        return NoIntersection(f"only {np.count_nonzero(keep)} depth points near the gaze ray "
-                              f"(need {params.min_points})", int(np.count_nonzero(keep)))
-    s_in, points_in = s[keep], points[keep]
+    """First surface, PCA normal and planarity of the points (N, 3) Eq. 5.1 keeps (see :func:`_equation_5_1`)."""
+    inliers = np.flatnonzero(keep)
+    if len(inliers) < params.min_points:
+        return NoIntersection(f"only {len(inliers)} depth points near the gaze ray (need {params.min_points})",
+                              len(inliers))
+    s_in = s[inliers]
     order = np.argsort(s_in)
     s_sorted = s_in[order]
     gaps = np.flatnonzero(np.diff(s_sorted) > params.surface_gap_m)
+    if len(gaps) == 0:  # one surface, large enough (counted above): it is the one whether or not it reaches the axis
+        return _fit_surface(ray, points, s_sorted, distance, radius, inliers[order], params)
     starts = np.concatenate([[0], gaps + 1])
     ends = np.concatenate([gaps + 1, [len(s_sorted)]])
-    large = [(start, end) for start, end in zip(starts, ends) if end - start >= params.min_points]
-    if not large:
+    large = ends - starts >= params.min_points
+    if not large.any():
         return NoIntersection("no surface along the gaze ray has enough depth points "
-                              f"(largest cluster {int(np.max(ends - starts))})", int(len(s_in)))
+                              f"(largest cluster {int(np.max(ends - starts))})", len(inliers))
     # The ray meets the first surface that reaches its axis. A nearer one only at the rim of the acceptance
     # radius is something the ray passes beside (the robot base next to a table marker), not what it hits.
     # When no surface reaches the axis (the ray overshoots an edge with nothing in range behind it), the
     # nearest one stays the best guess.
-    core = (distance[keep] <= params.core_fraction * params.radius_at(s_in))[order]
-    start, end = next(((a, b) for a, b in large if np.count_nonzero(core[a:b]) >= params.min_core_points), large[0])
-    surface = order[start:end]
-    surface_points = points_in[surface]
-    centroid = surface_points.mean(axis=0)
-    centred = surface_points - centroid
-    eigenvalues, eigenvectors = np.linalg.eigh(centred.T @ centred / len(centred))
+    core = (distance[inliers] <= params.core_fraction * radius[inliers])[order]
+    reaching = large & (np.add.reduceat(core.view(np.uint8), starts, dtype=np.intp) >= params.min_core_points)
+    first = int(np.argmax(reaching)) if reaching.any() else int(np.argmax(large))
+    start, end = int(starts[first]), int(ends[first])
+    return _fit_surface(ray, points, s_sorted[start:end], distance, radius, inliers[order[start:end]], params)
+
+
+def _fit_surface(ray: GazeRay, points, s_surface, distance, radius, surface, params: IntersectionParams
+                 ) -> Intersection | NoIntersection:
+    """PCA normal, depth fit and planarity of one surface: ``points[surface]``, ``s_surface`` their ranges (sorted)."""
+    surface_points = np.take(points, surface, axis=0)
+    n = len(surface)
+    # The mean and the offsets as surface_points.mean(axis=0) and surface_points − centroid compute them (the
+    # same column sums in the same order, the same subtractions), in C: numpy loops over rows of 3 one by one.
+    # The same numbers then go into the same BLAS and LAPACK calls: the fit is the band's, to the bit.
+    centroid = cv2.reduce(surface_points, 0, cv2.REDUCE_SUM, dtype=cv2.CV_64F)[0] / n
+    centred = cv2.subtract(surface_points.reshape(n, 1, 3), (*centroid, 0.0)).reshape(n, 3)
+    eigenvalues, eigenvectors = np.linalg.eigh(centred.T @ centred / n)
     normal = eigenvectors[:, 0]
     depth_residual = None
     if params.normal_fit == "depth":
@@ -496,18 +594,15 @@ def _fit_first_surface(ray: GazeRay, points, s, distance, keep, params: Intersec
     if depth_residual is None:  # PCA: perpendicular residual, seen along the rays it is at least as large
         depth_residual = float(np.sqrt(max(eigenvalues[0], 0.0)))
     expected = float(depth_std_m(centroid[2]))
-    problem = _planarity_problem(surface_points, centroid, eigenvalues, eigenvectors, normal, ray,
-                                 depth_residual, expected, params)
+    problem = _planarity_problem(centred, centroid, eigenvalues, eigenvectors, normal, ray, depth_residual,
+                                 expected, params)
     if problem and params.require_plane:
-        return NoIntersection(problem, len(surface))
+        return NoIntersection(problem, n)
     if problem:
         # Not a plane, but still *where* the user looks (closest-marker mode needs only the point):
         # the median range of the surface points nearest the ray's axis.
-        rel = surface_points - ray.origin_m
-        s_surface = rel @ ray.direction
-        lateral = np.linalg.norm(rel - s_surface[:, None] * ray.direction, axis=1)
-        core = lateral <= 0.5 * params.radius_at(s_surface)
-        range_m = float(np.median(s_surface[core] if np.count_nonzero(core) >= 3 else s_surface))
+        core = distance[surface] <= 0.5 * radius[surface]
+        range_m = _median_of_sorted(s_surface[core] if np.count_nonzero(core) >= 3 else s_surface)
     else:
         range_m = float(normal @ (centroid - ray.origin_m) / (normal @ ray.direction))
     return Intersection(
@@ -515,7 +610,7 @@ def _fit_first_surface(ray: GazeRay, points, s, distance, keep, params: Intersec
         normal=normal,
         centroid_m=centroid,
         range_m=range_m,
-        n_points=int(len(surface)),
+        n_points=n,
         residual_rms_m=depth_residual,
         expected_noise_m=expected,
         radius_m=float(params.radius_at(range_m)),
@@ -525,10 +620,16 @@ def _fit_first_surface(ray: GazeRay, points, s, distance, keep, params: Intersec
     )
 
 
-def _planarity_problem(points, centroid, eigenvalues, eigenvectors, normal, ray, depth_residual, expected,
+def _median_of_sorted(values: np.ndarray) -> float:
+    """np.median of ascending ``values`` (N,), N ≥ 1, without sorting them again."""
+    half = len(values) // 2
+    return float(values[half] if len(values) % 2 else (values[half - 1] + values[half]) / 2.0)
+
+
+def _planarity_problem(centred, centroid, eigenvalues, eigenvectors, normal, ray, depth_residual, expected,
                        params: IntersectionParams) -> str:
-    """Why the surface points are not a usable plane, or "" when they are."""
-    if abs(normal @ ray.direction) < np.cos(np.radians(85.0)):
+    """Why the surface points (``centred``: (N, 3) offsets from ``centroid``) are not a usable plane, or ""."""
+    if abs(normal @ ray.direction) < _GRAZING_COS:
         return "gaze ray grazes the surface (more than 85° from its normal)"
     tolerance = params.planarity_k * expected + params.planarity_floor_m
     if depth_residual > tolerance:
@@ -536,9 +637,9 @@ def _planarity_problem(points, centroid, eigenvalues, eigenvectors, normal, ray,
                 f"allowed at {centroid[2]:.2f} m")
     if np.sqrt(max(eigenvalues[1], 0.0) / max(eigenvalues[2], 1e-18)) < params.min_spread_ratio:
         return "surface points lie along a line, the plane is undetermined"
-    curvature = _curvature_rms(points, centroid, eigenvectors, normal)
+    curvature = _curvature_rms(centred, eigenvectors, normal)
     # Pure noise leaves a quadratic fit of ~σ·sqrt(6/N); demand three times that, and a physical floor.
-    curvature_limit = max(params.curvature_floor_m, 3.0 * expected * np.sqrt(6.0 / len(points)))
+    curvature_limit = max(params.curvature_floor_m, 3.0 * expected * np.sqrt(6.0 / len(centred)))
     if curvature > curvature_limit:
         return (f"not a plane: the surface bends by {curvature * 1000:.1f} mm RMS "
                 f"(> {curvature_limit * 1000:.1f} mm) around the gaze point — an edge or a corner?")

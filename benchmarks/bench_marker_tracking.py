@@ -1,0 +1,124 @@
+"""Marker tracking: ``TrackingMarkerDetector.detect`` as ``HeadsetLocalizer.update`` calls it, against a per-marker
+loop doing the same tracking step and against one full-frame ``ArucoDetector.detectMarkers``.
+
+Run ``python -m benchmarks.bench_marker_tracking`` (a minute or two); ``--frames N`` (default 120), ``--head
+sway|look``, ``--noise STD`` (image noise, grey levels, default 2), ``--resolution WxH`` (default 1920x1080).
+
+The frames are bench_localization's: a simulated head swaying 2 m from the thesis table (or turning between its
+corners). For every frame, in the same loop:
+
+- ours: the detector's ``detect`` inside ``HeadsetLocalizer.update``, timed there, with the markers the
+  localiser expects (the map projected with its predicted pose);
+- naive: the same expected markers tracked one at a time with the public ``refine_corners`` and
+  ``verify_markers`` — the per-marker loop a first implementation would write, and only the tracking step (no
+  regions, no discovery, no memory), so it does less than ours;
+- full frame: ``detectMarkers`` on the whole colour image, what tracking replaces.
+
+Ours runs first on each frame; the baselines then find the frame's pixels in cache, which favours them. Printed:
+median and p95 of each, the ratios of the medians, and in how many frames the per-marker loop confirmed exactly
+the expected markers ours tracked (its corners differ slightly: each marker's profiles are sampled at its own
+steps, not at the longest search of the frame).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import cv2
+import numpy as np
+
+from benchmarks.bench_localization import _frames
+from benchmarks.timing import Timing
+from pupil_plugin.core.localization import HeadsetLocalizer, LocalizerParams
+from pupil_plugin.core.markers import make_aruco_detector, refine_corners, verify_markers
+from pupil_plugin.core.workspace import default_workspace_path, load_workspace
+
+
+def _track_one_by_one(image, ids, corners, codes: np.ndarray, track_search_px: float) -> set[int]:
+    """Ids of the expected markers confirmed by the tracking step, one marker per call."""
+    cells = codes.shape[1]
+    confirmed = set()
+    for marker_id, quad in zip(np.asarray(ids).tolist(), np.asarray(corners, dtype=np.float64)):
+        if not np.all(np.isfinite(quad)):
+            continue
+        cell_px = np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1).min() / cells
+        refined, ok = refine_corners(image, quad[None], search_px=float(np.clip(0.9 * cell_px, 1.5, track_search_px)))
+        if ok[0] and np.linalg.norm(refined[0] - quad, axis=1).max() > 1.0:
+            refined, ok = refine_corners(image, refined)
+        if ok[0] and verify_markers(image, [marker_id], refined, codes)[0]:
+            confirmed.add(marker_id)
+    return confirmed
+
+
+def measure(resolution=(1920, 1080), n: int = 120, *, head: str = "sway", image_noise_std: float = 2.0) -> dict:
+    """Median / p95 of ours, the per-marker loop and a full-frame detection, interleaved frame by frame."""
+    workspace = load_workspace(default_workspace_path())
+    intrinsics, times, frames = _frames(resolution, n, head=head, image_noise_std=image_noise_std)
+    params = LocalizerParams()
+    localizer = HeadsetLocalizer(workspace, intrinsics, params)
+    detector = localizer.detector
+    full_frame = make_aruco_detector(workspace.dictionary)
+    calls = []  # (seconds, image, expected ids, expected corners, detections) of the detector's calls
+    detect = detector.detect
+
+    def timed_detect(image, expected_ids=None, expected_corners_px=None):
+        t0 = time.perf_counter()
+        detections = detect(image, expected_ids, expected_corners_px)
+        calls.append((time.perf_counter() - t0, image, expected_ids, expected_corners_px, detections))
+        return detections
+
+    detector.detect = timed_detect
+    ours_s, naive_s, full_s = [], [], []
+    compared = agreed = tracked_frames = 0
+    for t, frame in zip(times, frames):
+        localizer.update(frame.bgr, frame.depth_m, float(t))
+        seconds, image, expected_ids, expected_corners, detections = calls[-1]
+        ours_s.append(seconds)
+        tracked_frames += not detections.full_frame
+        if expected_ids is not None and len(expected_ids):
+            t0 = time.perf_counter()
+            confirmed = _track_one_by_one(image, expected_ids, expected_corners, detector.codes,
+                                          params.tracking.track_search_px)
+            naive_s.append(time.perf_counter() - t0)
+            if not detections.full_frame:
+                compared += 1
+                agreed += confirmed == set(detections.ids.tolist()) & set(np.asarray(expected_ids).tolist())
+        t0 = time.perf_counter()
+        full_frame.detectMarkers(frame.bgr)
+        full_s.append(time.perf_counter() - t0)
+    ours = Timing.from_seconds("detect in HeadsetLocalizer.update (ours)", ours_s)
+    naive = Timing.from_seconds("per-marker tracking loop", naive_s)
+    full = Timing.from_seconds("full-frame detectMarkers", full_s)
+    return {
+        "resolution": f"{resolution[0]}x{resolution[1]}", "head": head, "image_noise_std": image_noise_std,
+        "frames": n, "tracked_frames": tracked_frames, "ours": ours.as_dict(), "naive": naive.as_dict(),
+        "full_frame": full.as_dict(), "naive_over_ours": naive.median_ms / ours.median_ms,
+        "full_frame_over_ours": full.median_ms / ours.median_ms,
+        "same_markers_as_naive": {"frames": compared, "agreed": agreed}, "cv2_threads": cv2.getNumThreads(),
+    }
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=120)
+    parser.add_argument("--head", choices=("sway", "look"), default="sway")
+    parser.add_argument("--noise", type=float, default=2.0, help="image noise, grey levels")
+    parser.add_argument("--resolution", default="1920x1080", help="WxH")
+    args = parser.parse_args(argv)
+    width, height = (int(v) for v in args.resolution.lower().split("x"))
+    row = measure((width, height), args.frames, head=args.head, image_noise_std=args.noise)
+    print(f"{row['resolution']} {row['head']}, image noise {row['image_noise_std']:g}, {row['frames']} frames "
+          f"({row['tracked_frames']} tracked, the others scanned in full):")
+    for key in ("ours", "naive", "full_frame"):
+        timing = row[key]
+        print(f"  {timing['name']:<42} median {timing['median_ms']:7.3f} ms   p95 {timing['p95_ms']:7.3f} ms")
+    print(f"  per-marker loop / ours {row['naive_over_ours']:.2f}x, full frame / ours {row['full_frame_over_ours']:.2f}x "
+          f"(medians); per-marker loop confirmed the same markers in {row['same_markers_as_naive']['agreed']} of "
+          f"{row['same_markers_as_naive']['frames']} tracked frames")
+    return json.loads(json.dumps(row))
+
+
+if __name__ == "__main__":
+    main()

@@ -342,14 +342,18 @@ def _fit_once(xy: np.ndarray, used: np.ndarray | None) -> tuple[np.ndarray, np.n
 
 
 def _intersect(line_a: np.ndarray, line_b: np.ndarray) -> np.ndarray:
-    """Points (…, 2) where lines (3, …) ``a x + b y = c`` meet, by Cramer's rule (NaN where near parallel)."""
-    (a1, b1, c1), (a2, b2, c2) = line_a, line_b
-    det = a1 * b2 - b1 * a2
-    det = np.where(np.abs(det) > 1e-9, det, np.nan)
-    points = np.empty(det.shape + (2,))
-    np.divide(c1 * b2 - b1 * c2, det, out=points[..., 0])
-    np.divide(a1 * c2 - c1 * a2, det, out=points[..., 1])
-    return points
+    """Points (…, 2) where lines (3, …) ``a x + b y = c`` meet (NaN where near parallel).
+
+    LAPACK's LU solve, not Cramer's rule: the same corners to the last bit as before this function was batched, so
+    that a localiser fed with them follows the same poses.
+    """
+    (a1, b1, _), (a2, b2, _) = line_a, line_b
+    safe = np.abs(a1 * b2 - b1 * a2) > 1e-9
+    normals = np.stack([line_a[:2], line_b[:2]]).transpose(2, 3, 0, 1)  # (…, 2, 2): one line per row
+    if not safe.all():
+        normals = np.where(safe[..., None, None], normals, np.eye(2))
+    points = np.linalg.solve(normals, np.stack([line_a[2], line_b[2]], axis=-1)[..., None])[..., 0]
+    return points if safe.all() else np.where(safe[..., None], points, np.nan)
 
 
 def _unpack(corners, ids) -> tuple[np.ndarray, np.ndarray]:

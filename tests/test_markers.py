@@ -143,6 +143,19 @@ def test_refine_keeps_corners_it_cannot_measure():
     np.testing.assert_array_equal(refined, corners)
 
 
+def test_refine_drops_edge_points_taken_on_an_occluder():
+    corners = square((100, 80), 48, angle_deg=12)
+    image = render((200, 160), [(7, corners)], blur_px=0.6, bgr=False)
+    # A grey speck on the white margin just off the top edge, where its third profile crosses (0.43 of the way):
+    # the half-level crossing there lies beyond it, far off the edge line, and must not pull the line.
+    outward = np.array([corners[1, 1] - corners[0, 1], corners[0, 0] - corners[1, 0]]) / 48
+    speck = corners[0] + 0.43 * (corners[1] - corners[0]) + 1.2 * outward
+    cv2.circle(image, tuple(int(v) for v in np.round(speck)), 1, 90, -1)
+    refined, ok = refine_corners(image, (corners + np.array([0.8, -0.6]))[None])
+    assert ok[0]
+    assert np.abs(refined[0] - corners).max() < 0.1
+
+
 # --- regions --------------------------------------------------------------------------------------
 
 

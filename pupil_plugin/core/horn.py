@@ -9,14 +9,15 @@ The quaternion comes out as ``(w, x, y, z)``, and a rotation, never a reflection
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from pupil_plugin.core.camera import check_points_3d
-from shared.geometry import matrix_from_quat, quat_canonical, quat_normalize
 
-__all__ = ["RigidFit", "NoRigidFit", "horn_absolute_orientation", "horn_n_matrix"]
+__all__ = ["RigidFit", "NoRigidFit", "horn_absolute_orientation", "horn_fit", "horn_n_matrix"]
 
 #: Smallest allowed ratio of the second to the first singular value of the centred points: below it the points are
 #: (numerically) on a line, and the rotation about that line is undetermined.
@@ -62,9 +63,11 @@ def horn_n_matrix(S) -> np.ndarray:
     """Horn's symmetric 4×4 matrix from the cross-covariance ``S = Σ wᵢ b'_i a'_iᵀ`` (b = source, a = target).
 
     ``qᵀ N q`` equals ``Σ wᵢ a'_i · (q b'_i q*)`` for a unit quaternion ``q = (w, x, y, z)``, so its maximiser
-    is the best rotation.
+    is the best rotation. ``S``: (3, 3) array, or nested lists of floats.
     """
-    S = np.asarray(S, dtype=np.float64)
+    if not isinstance(S, list):
+        S = np.asarray(S, dtype=np.float64).tolist()
+    # Python floats: on a 3×3 input, numpy calls would cost more than the arithmetic.
     (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = S
     return np.array(
         [
@@ -108,28 +111,90 @@ def horn_absolute_orientation(points_a, points_b, *, weights=None) -> RigidFit |
         return NoRigidFit("non-finite points or weights")
     if np.any(w < 0):
         return NoRigidFit("negative weights")
-    used = w > 0
-    if np.count_nonzero(used) < 3:
-        return NoRigidFit(f"{np.count_nonzero(used)} weighted points, need 3")
-
-    w_sum = w.sum()
-    centroid_a = w @ a / w_sum
-    centroid_b = w @ b / w_sum
-    a0 = a - centroid_a
-    b0 = b - centroid_b
-    for name, centred in (("points_a", a0), ("points_b", b0)):
-        # Eigenvalues of the weighted scatter are the squared singular values of the weighted points.
-        spread = np.linalg.eigvalsh((centred * w[:, None]).T @ centred)
-        if spread[2] <= 0 or spread[1] <= _COLLINEAR_RATIO**2 * spread[2]:
-            return NoRigidFit(f"{name} are collinear or coincident: the rotation about their line is undetermined")
-
-    S = (b0 * w[:, None]).T @ a0
-    eigenvalues, eigenvectors = np.linalg.eigh(horn_n_matrix(S))
-    q = quat_canonical(quat_normalize(eigenvectors[:, -1]))
-    R = matrix_from_quat(q)
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = centroid_a - R @ centroid_b
-    residuals = np.linalg.norm(a - (b @ R.T + T[:3, 3]), axis=1)
-    rms = float(np.sqrt(w @ residuals**2 / w_sum))
+    # About their means, the raw moments horn_fit works from keep their precision wherever the points are.
+    offset_a, offset_b = (a.mean(axis=0), b.mean(axis=0)) if len(a) else (np.zeros(3), np.zeros(3))
+    fit = horn_fit(np.concatenate((a - offset_a, np.ones((len(a), 1)), b - offset_b), axis=1), np.sqrt(w))
+    if not fit:
+        return fit
+    T, q = fit
+    T[:3, 3] += offset_a - T[:3, :3] @ offset_b
+    residuals = np.linalg.norm(a - (b @ T[:3, :3].T + T[:3, 3]), axis=1)
+    rms = float(np.sqrt(w @ residuals**2 / w.sum()))
     return RigidFit(T_a_b=T, quat_wxyz=q, residuals_m=residuals, rms_m=rms)
+
+
+def horn_fit(points: np.ndarray, root_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray] | NoRigidFit:
+    """The solve of :func:`horn_absolute_orientation`, for callers that build and check their input themselves.
+
+    Parameters
+    ----------
+    points : (N, 7) float64
+        Each point in frame a (3 columns), a 1, then the point in frame b (3 columns): a homogeneous frame-a
+        point beside the frame-b point. The fit works from raw weighted moments, so both sets should be near
+        their frame's origin compared with their spread (offset them first otherwise).
+    root_weights : (N,) float64
+        Square roots of the non-negative weights (not checked).
+
+    Returns
+    -------
+    (T_a_b, quat_wxyz) : (4, 4) float64, (4,) float64
+        The transform and its rotation as a canonical unit quaternion (w ≥ 0).
+    NoRigidFit
+        For fewer than 3 weighted points, non-finite values, or points on a line.
+    """
+    weighted = np.count_nonzero(root_weights)  # non-negative weights: non-zero is positive
+    if weighted < 3:
+        return NoRigidFit(f"{weighted} weighted points, need 3")
+    scaled = points * root_weights[:, None]
+    # One product: Σ w zᵢ zⱼ for z = (a, 1, b), the weight sum, the first moments and both second moments.
+    moments = (scaled.T @ scaled).tolist()
+    first = moments[3]  # Σ w (a, 1, b)
+    if not math.isfinite(sum(first)):  # a non-finite point makes these so, whatever its weight
+        return NoRigidFit("non-finite points or weights")
+    total = first[3]
+    centroid_a = [first[i] / total for i in range(3)]
+    centroid_b = [first[4 + i] / total for i in range(3)]
+    # Centred: Σ w p'ᵢ q'ⱼ = Σ w pᵢ qⱼ − (Σ w pᵢ) q̄ⱼ.
+    scatter_a = [[moments[i][j] - first[i] * centroid_a[j] for j in range(3)] for i in range(3)]
+    scatter_b = [[moments[4 + i][4 + j] - first[4 + i] * centroid_b[j] for j in range(3)] for i in range(3)]
+    for name, scatter in (("points_a", scatter_a), ("points_b", scatter_b)):
+        if _collinear(scatter):
+            return NoRigidFit(f"{name} are collinear or coincident: the rotation about their line is undetermined")
+    # S = Σ w b' a'ᵀ
+    N = horn_n_matrix([[moments[4 + i][j] - first[4 + i] * centroid_a[j] for j in range(3)] for i in range(3)])
+    # OpenCV's Jacobi solver: the same eigenvector as LAPACK to rounding, at a fraction of numpy.linalg's call cost.
+    ok, _, eigenvectors = cv2.eigen(N)
+    qw, qx, qy, qz = eigenvectors[0].tolist() if ok else np.linalg.eigh(N)[1][:, -1].tolist()
+    norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    # Canonical sign: w ≥ 0, ties broken on the first non-zero of x, y, z.
+    if (qw or qx or qy or qz) < 0:
+        norm = -norm
+    qw, qx, qy, qz = qw / norm, qx / norm, qy / norm, qz / norm
+    r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)
+    r10, r11, r12 = 2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)
+    r20, r21, r22 = 2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)
+    (ax, ay, az), (bx, by, bz) = centroid_a, centroid_b
+    T = np.array([
+        r00, r01, r02, ax - (r00 * bx + r01 * by + r02 * bz),
+        r10, r11, r12, ay - (r10 * bx + r11 * by + r12 * bz),
+        r20, r21, r22, az - (r20 * bx + r21 * by + r22 * bz),
+        0.0, 0.0, 0.0, 1.0,
+    ]).reshape(4, 4)
+    return T, np.array([qw, qx, qy, qz])
+
+
+def _collinear(scatter: list[list[float]]) -> bool:
+    """Whether points with this weighted scatter (3×3) are on a line or a point: the middle eigenvalue at most
+    ``_COLLINEAR_RATIO²`` of the largest (or the largest not positive).
+
+    The eigenvalues λ₁ ≤ λ₂ ≤ λ₃ of a scatter bound λ₂/λ₃ from below by c₂ / (3 tr²), c₂ = λ₁λ₂ + λ₁λ₃ + λ₂λ₃ the
+    sum of its principal 2×2 minors (λ₂λ₃ ≤ c₂, λ₃ ≤ tr): that settles every spread-out point set without an
+    eigendecomposition (the margin of 10 covers the rounding of c₂).
+    """
+    (m00, m01, m02), (_, m11, m12), (_, _, m22) = scatter
+    trace = m00 + m11 + m22
+    minors = m00 * m11 - m01 * m01 + m00 * m22 - m02 * m02 + m11 * m22 - m12 * m12
+    if trace > 0 and minors > 30 * _COLLINEAR_RATIO**2 * trace * trace:
+        return False
+    _, middle, largest = np.linalg.eigvalsh(np.array(scatter)).tolist()
+    return largest <= 0 or middle <= _COLLINEAR_RATIO**2 * largest

@@ -25,6 +25,7 @@ Every failure is a :class:`NoEstimate` with a reason; nothing raises for bad fra
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field, replace
 from typing import Mapping
 
@@ -33,7 +34,7 @@ import numpy as np
 
 from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.depth_correction import DepthCorrection
-from pupil_plugin.core.horn import horn_absolute_orientation
+from pupil_plugin.core.horn import horn_fit
 from pupil_plugin.core.marker_depth import MarkerCorners3D, MarkerDepthParams, marker_corners_3d
 from pupil_plugin.core.markers import MarkerDetections, TrackingMarkerDetector, TrackingParams
 from shared.geometry import (
@@ -305,6 +306,16 @@ class HeadsetLocalizer:
         self._raw: list[_Pose] = []  # the last two raw poses, oldest first
         self._smoothed: _Pose | None = None
         self._noise: _Noise | None = None  # the fused refinement's current estimate of image and depth noise
+        # What depends only on the map, the camera and the parameters, once: the per-frame work is on a few
+        # dozen points, where each numpy call costs more than its arithmetic.
+        self._camera = _Pinhole(intrinsics)
+        self._size = intrinsics.size
+        corners = marker_map.corners_world_m
+        self._corners_world_h = np.concatenate((corners, np.ones((*corners.shape[:2], 1))), axis=2)
+        self._normal_offsets = np.einsum("nd,nd->n", marker_map.normals_world, corners.mean(axis=1))  # n · c
+        self._view_min_z_m = max(params.min_z_m, 1e-9)  # CameraIntrinsics.project gives NaN for z <= 1e-9
+        other = marker_map.other_marker_size_m
+        self._other_size_m = float("nan") if other is None else float(other)
 
     def reset(self) -> None:
         """Forget the past: the next frame is searched in full and nothing is smoothed."""
@@ -331,10 +342,10 @@ class HeadsetLocalizer:
         if problem:
             return NoEstimate(problem, t_pupil_s=_as_time(t_pupil_s))
         t = float(t_pupil_s)
-        predicted = self._predicted_pose(t)
-        detections = self.detector.detect(bgr, *self._expected_markers(predicted))
+        expected_ids, expected_px, normals_camera = self._expected_markers(self._predicted_pose(t))
+        detections = self.detector.detect(bgr, expected_ids, expected_px)
         try:
-            estimate = self._estimate(detections, depth_m, t, predicted)
+            estimate = self._estimate(detections, depth_m, t, normals_camera)
         except (cv2.error, np.linalg.LinAlgError) as exc:
             estimate = NoEstimate(f"solver failed: {exc}", t_pupil_s=t, detections=detections)
         if not estimate:
@@ -347,7 +358,7 @@ class HeadsetLocalizer:
             return f"frame time {t_pupil_s!r} is not a finite number"
         if self._raw and float(t_pupil_s) < self._raw[-1].t_pupil_s:
             return f"frame time {float(t_pupil_s):.6f} s is before the previous frame's {self._raw[-1].t_pupil_s:.6f} s"
-        width, height = self.intrinsics.size
+        width, height = self._size
         if not isinstance(bgr, np.ndarray):
             return f"colour image must be a numpy array, got {type(bgr).__name__}"
         if bgr.dtype != np.uint8:
@@ -368,67 +379,97 @@ class HeadsetLocalizer:
         return ""
 
     def _estimate(self, detections: MarkerDetections, depth_m, t: float,
-                  predicted: np.ndarray | None) -> LocalizationResult | NoEstimate:
+                  normals_camera: np.ndarray | None) -> LocalizationResult | NoEstimate:
+        """The pose from one frame's detections; ``normals_camera`` (N, 3): the map markers' normals at the
+        predicted pose, or None without one."""
+        n = len(detections)
+        if n == 0:
+            return NoEstimate("no markers detected", t, (), detections)
+        ids = detections.ids
+        id_list = ids.tolist()
+        find = self.marker_map._index.get
+        index_list = [find(i, -1) for i in id_list]
+        index = np.array(index_list, dtype=np.int64)
+        duplicated = _duplicates(id_list) if len(set(id_list)) < n else ()
         rejected: list[tuple[int, str]] = []
-        index = np.array([-1 if (k := self.marker_map.index_of(i)) is None else k for i in detections.ids],
-                         dtype=np.int64)
-        ids, counts = np.unique(detections.ids, return_counts=True)
-        duplicated = set(ids[counts > 1].tolist())
-        usable = np.zeros(len(detections), bool)
-        for row, (marker_id, k) in enumerate(zip(detections.ids.tolist(), index)):
-            if marker_id in duplicated:
-                rejected.append((marker_id, "id seen more than once in the frame"))
-            elif k < 0:
-                rejected.append((marker_id, "not in the marker map"))
-            else:
-                usable[row] = True
-        corners_camera = np.full((len(detections), 4, 3), np.nan)
-        if not np.any(usable):
-            reason = ("no markers detected" if len(detections) == 0
-                      else f"no usable map markers among {len(detections)} detected")
-            return NoEstimate(reason, t, tuple(rejected), detections)
-        rows = np.flatnonzero(usable)
-        world = self.marker_map.corners_world_m[index[rows]]
-        pixels = detections.undistorted_px[rows]
-        marker_ids = detections.ids[rows]
+        rows = None  # None: every detection is a distinct map marker (the usual frame)
+        if duplicated or -1 in index_list:
+            for marker_id, k in zip(id_list, index_list):
+                if marker_id in duplicated:
+                    rejected.append((marker_id, "id seen more than once in the frame"))
+                elif k < 0:
+                    rejected.append((marker_id, "not in the marker map"))
+            rows = np.flatnonzero((index >= 0) & ~np.isin(ids, list(duplicated)))
+            if len(rows) == 0:
+                return NoEstimate(f"no usable map markers among {n} detected", t, tuple(rejected), detections)
+        if rows is None:
+            pixels, marker_ids, used_index = detections.undistorted_px, ids, index
+        else:
+            pixels, marker_ids, used_index = detections.undistorted_px[rows], ids[rows], index[rows]
+        world_h = self._corners_world_h[used_index]
 
-        depth3d = None
-        if depth_m is not None:
-            sizes = np.full(len(detections), np.nan if self.marker_map.other_marker_size_m is None
-                            else self.marker_map.other_marker_size_m)
-            sizes[index >= 0] = self.marker_map.sizes_m[index[index >= 0]]
-            if self.params.method == "pnp":
-                sizes[index >= 0] = np.nan  # the pose does not use depth: measure only markers outside the map
-            unique = np.array([i not in duplicated for i in detections.ids.tolist()], dtype=bool)
-            measured = np.flatnonzero(np.isfinite(sizes) & unique)
-            all_depth = marker_corners_3d(depth_m, detections.corners_px[measured], self.intrinsics, sizes[measured],
+        depth = None
+        if depth_m is None:
+            corners_camera = np.full((n, 4, 3), np.nan)
+        else:
+            pnp = self.params.method == "pnp"
+            if rows is None and not pnp:  # every detection a distinct map marker: all are measured
+                measured = None
+                sizes = self.marker_map.sizes_m[index]
+                corners_px, undistorted_px = detections.corners_px.copy(), detections.undistorted_px.copy()
+                expected_normals = None if normals_camera is None else normals_camera[index]
+            else:
+                in_map = index >= 0
+                sizes = np.full(n, self._other_size_m)
+                # With PnP the pose does not use depth: measure only markers outside the map.
+                sizes[in_map] = np.nan if pnp else self.marker_map.sizes_m[index[in_map]]
+                keep = np.isfinite(sizes)
+                if duplicated:
+                    keep &= ~np.isin(ids, list(duplicated))
+                measured = np.flatnonzero(keep)
+                sizes, corners_px = sizes[measured], detections.corners_px[measured]
+                undistorted_px = detections.undistorted_px[measured]
+                expected_normals = None
+                if normals_camera is not None:
+                    expected_normals = normals_camera[index[measured]]
+                    expected_normals[index[measured] < 0] = np.nan
+            all_depth = marker_corners_3d(depth_m, corners_px, self.intrinsics, sizes,
                                           correction=self.params.correction, params=self.params.depth,
-                                          undistorted_px=detections.undistorted_px[measured],
-                                          expected_normals_camera=self._expected_normals(index[measured], predicted))
-            corners_camera[measured] = all_depth.corners_camera_m
-            if self.params.method != "pnp":
-                depth3d = _rows_of(all_depth, np.searchsorted(measured, rows))
-        solve = _Solve(self, world, pixels, marker_ids, depth3d, t)
+                                          undistorted_px=undistorted_px, expected_normals_camera=expected_normals)
+            if measured is None or len(measured) == n:
+                corners_camera = np.array(all_depth.corners_camera_m, dtype=np.float64)
+            else:
+                corners_camera = np.full((n, 4, 3), np.nan)
+                corners_camera[measured] = all_depth.corners_camera_m
+            if not pnp:
+                own = None if measured is None or (rows is None and len(measured) == n) else \
+                    np.searchsorted(measured, np.arange(n) if rows is None else rows)
+                depth = _MarkerDepth.of(all_depth, own, self.params.depth_sigma_floor_m)
+        solve = _Solve(self, world_h, pixels, marker_ids, depth, t)
         estimate = solve.run()
         self._noise = solve.noise
         if not estimate:
-            if depth3d is not None:
+            if depth is not None:
                 explained = {marker_id for marker_id, _ in solve.rejected}
-                solve.rejected += [(int(i), r) for i, r in zip(marker_ids, depth3d.reasons) if r and i not in explained]
+                solve.rejected += [(i, r) for i, r in zip(marker_ids.tolist(), depth.reasons)
+                                   if r and i not in explained]
             return NoEstimate(estimate.reason, t, tuple(rejected + solve.rejected), detections)
         used = estimate.used
-        explained = {marker_id for marker_id, _ in solve.rejected}
-        for k in np.flatnonzero(~used):
-            if int(marker_ids[k]) not in explained:
-                reason = depth3d.reasons[k] if depth3d is not None and depth3d.reasons[k] else "not used"
-                solve.rejected.append((int(marker_ids[k]), reason))
+        every = bool(used.all())
+        if not every:
+            explained = {marker_id for marker_id, _ in solve.rejected}
+            for k in np.flatnonzero(~used).tolist():
+                marker_id = int(marker_ids[k])
+                if marker_id not in explained:
+                    reason = depth.reasons[k] if depth is not None and depth.reasons[k] else "not used"
+                    solve.rejected.append((marker_id, reason))
         return LocalizationResult(
             T_world_camera=estimate.T_world_camera,
             t_pupil_s=t,
             method=estimate.method,
             residual_rms_m=estimate.residual_rms_m,
             reprojection_rms_px=estimate.reprojection_rms_px,
-            markers_used=tuple(int(i) for i in marker_ids[used]),
+            markers_used=tuple(id_list if every and rows is None else marker_ids[used].tolist()),
             markers_rejected=tuple(rejected + solve.rejected),
             detections=detections,
             corners_camera_m=corners_camera,
@@ -451,41 +492,33 @@ class HeadsetLocalizer:
         if not 0 < dt_previous <= self.params.max_prediction_age_s:
             return last
         # The camera's motion over the last frame, in its own frame, scaled to this frame's interval.
-        R_previous, R_latest = previous.T_world_camera[:3, :3], latest.T_world_camera[:3, :3]
+        motion = _inverse(previous.T_world_camera) @ latest.T_world_camera
         fraction = (t - latest.t_pupil_s) / dt_previous
-        rotvec = cv2.Rodrigues(R_previous.T @ R_latest)[0] * fraction
-        shift = R_previous.T @ (latest.T_world_camera[:3, 3] - previous.T_world_camera[:3, 3]) * fraction
-        predicted = latest.T_world_camera.copy()
-        predicted[:3, :3] = R_latest @ cv2.Rodrigues(rotvec)[0]
-        predicted[:3, 3] += R_latest @ shift
-        return predicted
+        motion[:3, :3] = cv2.Rodrigues(cv2.Rodrigues(motion[:3, :3])[0] * fraction)[0]
+        motion[:3, 3] *= fraction
+        return latest.T_world_camera @ motion
 
-    def _expected_markers(self, T_world_camera: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Map markers a (predicted) pose puts in view: ids (M,) and distorted corner pixels (M, 4, 2)."""
-        if T_world_camera is None:
-            return None, None
-        corners = _to_camera(T_world_camera, self.marker_map.corners_world_m)
-        # Markers seen from behind, or behind the camera, cannot be detected: do not look for them.
-        normal = self.marker_map.normals_world @ T_world_camera[:3, :3]  # out of the face, camera frame
-        facing = np.einsum("nd,nd->n", normal, corners.mean(axis=1)) < 0
-        in_front = np.all(corners[..., 2] > self.params.min_z_m, axis=1)
-        keep = facing & in_front
-        if not np.any(keep):
-            return np.zeros(0, np.int64), np.zeros((0, 4, 2))
-        pixels = self.intrinsics.project(corners[keep].reshape(-1, 3)).reshape(-1, 4, 2)
-        size = np.array(self.intrinsics.size, dtype=np.float64)
-        on_image = np.all((pixels >= 0) & (pixels <= size - 1), axis=(1, 2))
-        return self.marker_map.ids[keep][on_image], pixels[on_image]
 
-    def _expected_normals(self, index: np.ndarray, T_world_camera: np.ndarray | None) -> np.ndarray | None:
-        """Camera-frame normals (N, 3) of map markers (``index`` into the map, -1 = not in it: NaN) at a
-        (predicted) pose, or None without one."""
+    def _expected_markers(self, T_world_camera: np.ndarray | None):
+        """Map markers a (predicted) pose puts in view: ids (M,) and distorted corner pixels (M, 4, 2); and the
+        camera-frame normals (N, 3) of every map marker at that pose. All None without a pose."""
         if T_world_camera is None:
-            return None
-        normals = np.full((len(index), 3), np.nan)
-        known = index >= 0
-        normals[known] = self.marker_map.normals_world[index[known]] @ T_world_camera[:3, :3]
-        return normals
+            return None, None, None
+        R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
+        corners = (self.marker_map.corners_world_m - t) @ R
+        # Markers seen from behind, or behind the camera, cannot be detected: do not look for them. Facing the
+        # camera: n · (c − t) < 0 for the normal n (out of the face) and centre c, in any frame.
+        facing = self.marker_map.normals_world @ t > self._normal_offsets
+        keep = facing & (corners[..., 2].min(axis=1) > self._view_min_z_m)
+        normals = self.marker_map.normals_world @ R  # camera frame
+        if not keep.any():
+            return np.zeros(0, np.int64), np.zeros((0, 4, 2)), normals
+        pixels = self._camera.project(corners[keep].reshape(-1, 3)).reshape(-1, 4, 2)
+        on_image = ((pixels >= 0) & (pixels <= self._camera.image_max_px)).all(axis=(1, 2))
+        if on_image.all():
+            return self.marker_map.ids[keep], pixels, normals
+        keep[keep] = on_image
+        return self.marker_map.ids[keep], pixels[on_image], normals
 
     def _remember(self, estimate: LocalizationResult) -> None:
         self._raw = (self._raw + [_Pose(estimate.T_world_camera, estimate.t_pupil_s)])[-2:]
@@ -518,16 +551,76 @@ class HeadsetLocalizer:
 # --- one frame's solve ------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _Estimate:
-    T_world_camera: np.ndarray
-    method: str
-    used: np.ndarray  # (M,) bool over the usable markers
-    residual_rms_m: float
-    reprojection_rms_px: float
+class _Pinhole:
+    """The camera constants the per-frame arithmetic uses, as floats and small arrays made once."""
 
-    def __bool__(self) -> bool:
-        return True
+    def __init__(self, intrinsics: CameraIntrinsics):
+        self.K = intrinsics.K
+        self.D = intrinsics.D
+        self.distorted = intrinsics.has_distortion
+        self.fx, self.fy = float(intrinsics.K[0, 0]), float(intrinsics.K[1, 1])
+        self.cx, self.cy = float(intrinsics.K[0, 2]), float(intrinsics.K[1, 2])
+        self.focal = np.array([self.fx, self.fy])
+        self.focal_columns = np.repeat(self.focal, 7)  # scale of the columns of _PIXEL_MAP: u's, then v's
+        self.centre = np.array([self.cx, self.cy])
+        self.image_max_px = np.array(intrinsics.size, dtype=np.float64) - 1
+        self._zero = np.zeros(3)
+
+    def project(self, points_camera_m: np.ndarray) -> np.ndarray:
+        """Distorted pixels (N, 2) of camera-frame points (N, 3) with z > 1e-9 (as ``CameraIntrinsics.project``)."""
+        if self.distorted:
+            pixels, _ = cv2.projectPoints(points_camera_m.reshape(-1, 1, 3), self._zero, self._zero, self.K, self.D)
+            return pixels.reshape(-1, 2)
+        return points_camera_m[:, :2] / points_camera_m[:, 2:3] * self.focal + self.centre
+
+    def undistorted_px(self, points_camera_m: np.ndarray) -> np.ndarray:
+        """Ideal-pinhole pixels (..., 2) of camera-frame points (..., 3); non-finite behind z = 0."""
+        return points_camera_m[..., :2] / points_camera_m[..., 2:3] * self.focal + self.centre
+
+
+class _MarkerDepth:
+    """The depth corners of the usable markers (M of them), with the depth σ the estimators weigh them by."""
+
+    __slots__ = ("corners_camera_m", "valid", "reasons", "sigma_m")
+
+    def __init__(self, corners_camera_m: np.ndarray, valid: np.ndarray, reasons: tuple[str, ...],
+                 sigma_m: np.ndarray):
+        self.corners_camera_m = corners_camera_m  # (M, 4, 3)
+        self.valid = valid  # (M,) bool
+        self.reasons = reasons
+        self.sigma_m = sigma_m  # (M, 4) corner depth σ, NaN taken as 1 m, at least the floor
+
+    @classmethod
+    def of(cls, corners: MarkerCorners3D, rows: np.ndarray | None, floor_m: float) -> "_MarkerDepth":
+        """``corners``' rows ``rows`` (None: all)."""
+        camera, valid, sigma, reasons = (corners.corners_camera_m, corners.valid, corners.corner_depth_sigma_m,
+                                         corners.reasons)
+        if rows is not None:
+            camera, valid, sigma = camera[rows], valid[rows], sigma[rows]
+            reasons = tuple(reasons[i] for i in rows.tolist())
+        # np.maximum(np.nan_to_num(sigma, nan=1.0), floor_m) without nan_to_num's cost on the usual frame, where
+        # every σ is finite.
+        floored = np.maximum(sigma, floor_m)
+        if not math.isfinite(float(floored.sum())):
+            floored = np.minimum(np.maximum(np.where(np.isnan(sigma), 1.0, sigma), floor_m), _FLOAT_MAX)
+        return cls(camera, np.asarray(valid, dtype=bool), tuple(reasons), floored)
+
+
+_FLOAT_MAX = float(np.finfo(np.float64).max)
+
+
+class _Estimate:
+    """A pose that passed (or, from Horn for the fused refinement, skipped) the gates; truthy."""
+
+    __slots__ = ("T_world_camera", "method", "used", "residual_rms_m", "reprojection_rms_px")
+
+    def __init__(self, T_world_camera: np.ndarray, method: str, used: np.ndarray, residual_rms_m: float,
+                 reprojection_rms_px: float):
+        self.T_world_camera = T_world_camera
+        self.method = method
+        self.used = used  # (M,) bool over the usable markers
+        self.residual_rms_m = residual_rms_m
+        self.reprojection_rms_px = reprojection_rms_px
 
 
 @dataclass(frozen=True)
@@ -541,14 +634,16 @@ class _Failure:
 class _Solve:
     """Solve one frame's pose from the usable map markers (M of them)."""
 
-    def __init__(self, localizer: HeadsetLocalizer, world, pixels, ids, depth3d: MarkerCorners3D | None, t: float):
+    def __init__(self, localizer: HeadsetLocalizer, world_h, pixels, ids, depth: _MarkerDepth | None, t: float):
         self.params = localizer.params
+        self.camera = localizer._camera
         self.K = localizer.intrinsics.K
         self.prior = localizer._recent_pose(t)
-        self.world = world  # (M, 4, 3)
+        self.world_h = world_h  # (M, 4, 4) homogeneous world corners
+        self.world = world_h[..., :3]  # (M, 4, 3)
         self.pixels = pixels  # (M, 4, 2) undistorted
         self.ids = ids
-        self.depth3d = depth3d
+        self.depth = depth
         self.noise: _Noise | None = localizer._noise
         self.rejected: list[tuple[int, str]] = []
 
@@ -557,77 +652,87 @@ class _Solve:
 
     def run(self) -> _Estimate | _Failure:
         p = self.params
-        with_depth = np.zeros(len(self.ids), bool) if self.depth3d is None else self.depth3d.valid.copy()
+        with_depth = np.zeros(len(self.ids), bool) if self.depth is None else self.depth.valid
         # One marker's depth gives Horn a poor rotation, but the image fixes that in the fused refinement, and
         # depth resolves the single marker's two-fold ambiguity PnP cannot.
         needed = 1 if p.method == "fused" else p.min_depth_markers
-        if p.method != "pnp" and with_depth.sum() >= needed:
+        count = int(np.count_nonzero(with_depth))
+        if p.method != "pnp" and count >= needed:
             # The fused estimate is gated after the refinement: Horn's own gate would only cost time.
-            horn = self.horn(with_depth, gated=p.method == "horn")
+            horn = self.horn(with_depth, count, gated=p.method == "horn")
             if horn:
-                return self.fused(horn, with_depth) if p.method == "fused" else horn
+                return self.fused(horn, with_depth, count == len(with_depth)) if p.method == "fused" else horn
             if p.method == "horn":
                 return horn
         return self.pnp()
 
     # --- Horn with outlier rejection over markers ----------------------------------------------------
 
-    def horn(self, with_depth: np.ndarray, *, gated: bool = True) -> _Estimate | _Failure:
-        """Horn over the corners of the markers with depth; ``gated=False`` skips the final reprojection gate
-        (a start for the fused refinement, which is gated itself)."""
+    def horn(self, with_depth: np.ndarray, count: int, *, gated: bool = True) -> _Estimate | _Failure:
+        """Horn over the corners of the ``count`` markers with depth; ``gated=False`` skips the final
+        reprojection gate (a start for the fused refinement, which is gated itself)."""
         p = self.params
-        active = with_depth.copy()
-        camera = self.depth3d.corners_camera_m
-        sigma = np.maximum(np.nan_to_num(self.depth3d.corner_depth_sigma_m, nan=1.0), p.depth_sigma_floor_m)
-        weights = 1.0 / sigma**2
-
-        def fit(mask):
-            return horn_absolute_orientation(self.world[mask].reshape(-1, 3), camera[mask].reshape(-1, 3),
-                                             weights=weights[mask].reshape(-1))
-
-        own_gate = 3.0 * np.sqrt(np.mean(sigma**2, axis=1))
-        while True:
-            result = fit(active)
-            if not result:
-                return _Failure(f"Horn: {result.reason}")
-            marker_rms = self._marker_rms(result.T_a_b, camera)
-            if active.sum() <= 2:
-                break
-            candidates = np.flatnonzero(active)
-            worst = candidates[np.argmax(marker_rms[candidates])]
-            gate = max(p.marker_gate_m, own_gate[worst])
+        sigma = self.depth.sigma_m
+        sigma2 = sigma * sigma
+        # (M, 4, 7): homogeneous world corner, camera corner; each weighted by 1/σ² (horn_fit takes √weight).
+        points = np.concatenate((self.world_h, self.depth.corners_camera_m), axis=2)
+        root_weights = 1.0 / sigma
+        active = with_depth  # never written: the rounds below replace it
+        every = count == len(active)
+        result = self._fit(points, root_weights, None if every else active)
+        if not result:
+            return _Failure(f"Horn: {result.reason}")
+        T_world_camera, predicted, marker_rms = result
+        while count > 2:
+            worst = int(marker_rms.argmax() if every else np.argmax(np.where(active, marker_rms, -np.inf)))
+            own_gate = 3.0 * math.sqrt(float(sigma2[worst].sum()) / 4)
+            gate = max(p.marker_gate_m, own_gate)
             # Leaving one of M markers out grows its residual by about 1 / (1 - 1/M) (its leverage), at most 2×
             # for the few markers that still allow the test: below that, nobody is an outlier.
-            if marker_rms[worst] < gate * max(0.5, 1.0 - 1.5 / active.sum()):
+            if marker_rms[worst] < gate * max(0.5, 1.0 - 1.5 / count):
                 break
             without = active.copy()
             without[worst] = False
-            loo = fit(without)
+            loo = self._fit(points, root_weights, without)
             if not loo:
                 break
-            loo_rms = self._marker_rms(loo.T_a_b, camera)
-            typical = float(np.median(loo_rms[without]))
+            loo_rms = loo[2]
+            typical = _median(loo_rms[without].tolist())
             if loo_rms[worst] > max(gate, p.marker_gate_factor * typical):
                 self.reject(worst, f"outlier: corners {loo_rms[worst] * 1000:.0f} mm RMS off the other markers' pose")
-                active = without
+                # The fit without it is the next round's fit.
+                active, count, every = without, count - 1, False
+                T_world_camera, predicted, marker_rms = loo
                 continue
             break
-        if active.sum() == 2 and marker_rms[active].max() > p.marker_gate_m:
+        if count == 2 and marker_rms[active].max() > p.marker_gate_m:
             for k in np.flatnonzero(active):
                 self.reject(k, "two markers with depth disagree")
-            return _Failure(f"the {active.sum()} markers with depth disagree by "
+            return _Failure(f"the {count} markers with depth disagree by "
                             f"{marker_rms[active].max() * 1000:.0f} mm RMS")
-        T_world_camera = result.T_a_b
-        rms = float(np.sqrt(np.mean(marker_rms[active] ** 2)))
+        rms = _rms(marker_rms if every else marker_rms[active])
         if rms > p.max_residual_rms_m:
             return _Failure(f"Horn residual {rms * 1000:.1f} mm RMS exceeds {p.max_residual_rms_m * 1000:.0f} mm")
         if not gated:
             return _Estimate(T_world_camera, "horn", active, rms, float("nan"))
-        return self._gate(T_world_camera, "horn", active, residual_rms_m=rms)
+        return self._gate(T_world_camera, "horn", active, residual_rms_m=rms,
+                          camera=predicted if every else predicted[active])
 
-    def _marker_rms(self, T_world_camera: np.ndarray, camera: np.ndarray) -> np.ndarray:
-        predicted = _to_camera(T_world_camera, self.world)
-        return np.sqrt(np.mean(np.sum((predicted - camera) ** 2, axis=2), axis=1))
+    def _fit(self, points, root_weights, mask):
+        """Horn over the markers ``mask`` (None: all) of ``points`` (M, 4, 7, see :meth:`horn`): T_world_camera,
+        every marker's corners in the camera frame at that pose (M, 4, 3), and each marker's RMS distance from its
+        depth corners (M,)."""
+        if mask is None:
+            result = horn_fit(points.reshape(-1, 7), root_weights.reshape(-1))
+        else:
+            result = horn_fit(points[mask].reshape(-1, 7), root_weights[mask].reshape(-1))
+        if not result:
+            return result
+        T = result[0]
+        predicted = (self.world - T[:3, 3]).reshape(-1, 3) @ T[:3, :3]
+        offset = predicted - self.depth.corners_camera_m.reshape(-1, 3)
+        marker_rms = np.sqrt((offset * offset).reshape(-1, 12).sum(axis=1) * 0.25)
+        return T, predicted.reshape(-1, 4, 3), marker_rms
 
     # --- PnP -----------------------------------------------------------------------------------------
 
@@ -640,14 +745,14 @@ class _Solve:
             T_camera_world = self._pnp_many(active)
             if T_camera_world is None:
                 return _Failure("PnP found no solution")
-            errors = self._marker_reprojection(T_camera_world)
-            candidates = np.flatnonzero(active)
-            worst = candidates[np.argmax(errors[candidates])]
+            camera = _to_camera_from(T_camera_world, self.world)
+            errors = self._marker_reprojection(camera)
+            worst = int(np.argmax(np.where(active, errors, -np.inf)))
             if errors[worst] <= p.max_reprojection_rms_px or active.sum() <= 2:
                 break
             self.reject(worst, f"outlier: reprojects {errors[worst]:.1f} px RMS off the other markers' pose")
             active[worst] = False
-        return self._gate(_inverse(T_camera_world), "pnp", active)
+        return self._gate(_inverse(T_camera_world), "pnp", active, camera=camera[active])
 
     def _pnp_many(self, active: np.ndarray) -> np.ndarray | None:
         object_points = self.world[active].reshape(-1, 1, 3)
@@ -659,7 +764,7 @@ class _Solve:
         return _transform_from_rvec(rvec, tvec)
 
     def _pnp_single(self) -> _Estimate | _Failure:
-        object_points = self.world[0].reshape(-1, 1, 3)
+        object_points = np.ascontiguousarray(self.world[0]).reshape(-1, 1, 3)  # OpenCV needs it dense
         image_points = self.pixels[0].reshape(-1, 1, 2)
         count, rvecs, tvecs, errors = cv2.solvePnPGeneric(object_points, image_points, self.K, None,
                                                           flags=cv2.SOLVEPNP_IPPE)
@@ -675,103 +780,72 @@ class _Solve:
             choice = int(np.argmin(distance))
         return self._gate(candidates[choice], "pnp", np.ones(1, bool))
 
-    def _marker_reprojection(self, T_camera_world: np.ndarray) -> np.ndarray:
-        camera = _to_camera_from(T_camera_world, self.world)
+    def _marker_reprojection(self, camera: np.ndarray) -> np.ndarray:
+        """RMS reprojection error (M,) of each marker whose corners are at ``camera`` (M, 4, 3); inf where it
+        has none (a corner at or behind z = 0)."""
         with np.errstate(divide="ignore", invalid="ignore"):
-            projected = camera[..., :2] / camera[..., 2:3] * (self.K[0, 0], self.K[1, 1]) + self.K[:2, 2]
-        error = np.sqrt(np.mean(np.sum((projected - self.pixels) ** 2, axis=2), axis=1))
+            offset = self.camera.undistorted_px(camera) - self.pixels
+            error = np.sqrt(np.einsum("mcd,mcd->m", offset, offset) * 0.25)
         return np.where(np.isfinite(error), error, np.inf)
 
     # --- joint refinement ----------------------------------------------------------------------------
 
-    def fused(self, horn: _Estimate, with_depth: np.ndarray) -> _Estimate | _Failure:
-        """Refine Horn's pose on reprojection of every marker plus depth of the markers Horn used."""
+    def fused(self, horn: _Estimate, with_depth: np.ndarray, every_depth: bool) -> _Estimate | _Failure:
+        """Refine Horn's pose on reprojection of every marker plus depth of the markers Horn used
+        (``every_depth``: every marker has depth)."""
         p = self.params
         depth_markers = horn.used
         T_camera_world = _inverse(horn.T_world_camera)
-        image_markers = depth_markers.copy()
-        if not np.all(with_depth):
+        image_markers = depth_markers
+        if not every_depth:
             # Markers without depth join if the depth pose already puts them where they are seen.
-            errors = self._marker_reprojection(T_camera_world)
-            image_markers |= ~with_depth & (errors <= p.max_reprojection_rms_px)
+            errors = self._marker_reprojection(_to_camera_from(T_camera_world, self.world))
+            image_markers = depth_markers | (~with_depth & (errors <= p.max_reprojection_rms_px))
             for k in np.flatnonzero(~with_depth & ~image_markers):
-                self.reject(k, f"{self.depth3d.reasons[k]}; reprojects {errors[k]:.1f} px off the depth markers' "
+                self.reject(k, f"{self.depth.reasons[k]}; reprojects {errors[k]:.1f} px off the depth markers' "
                                "pose")
-        z_observed = self.depth3d.corners_camera_m[..., 2]
-        sigma_z = np.maximum(np.nan_to_num(self.depth3d.corner_depth_sigma_m, nan=1.0), p.depth_sigma_floor_m)
         # The balance of image and depth noise changes slowly: start from the last frame's, refine it once.
         carried = self.noise is not None
-        noise = replace(self.noise or _Noise(p.pixel_sigma_px, 1.0), depth_sigma_m=sigma_z)
         try:
-            refined = _refine(T_camera_world, self.world, self.pixels, z_observed, image_markers, depth_markers,
-                              self.K, noise, rounds=1 if carried else 3)
+            refined = _refine(T_camera_world, self.world_h, self.pixels, self.depth, image_markers, depth_markers,
+                              self.camera, self.noise or _Noise(p.pixel_sigma_px, 1.0), rounds=1 if carried else 3)
         except np.linalg.LinAlgError:
             refined = None
         if refined is None:
             return horn
-        T, noise = refined
-        estimate = self._gate(_inverse(T), "fused", image_markers,
-                              residual_rms_m=self._depth_rms(T, depth_markers))
+        T, noise, camera, reprojection, depth_rms = refined
+        estimate = self._gate(_inverse(T), "fused", image_markers, residual_rms_m=depth_rms, camera=camera,
+                              reprojection_rms_px=reprojection)
         if not estimate:
             return horn
-        self.noise = replace(noise, depth_sigma_m=None)
+        self.noise = noise
         return estimate
-
-    def _depth_rms(self, T_camera_world: np.ndarray, markers: np.ndarray) -> float:
-        camera = _to_camera_from(T_camera_world, self.world[markers])
-        residual = camera - self.depth3d.corners_camera_m[markers]
-        return float(np.sqrt(np.mean(np.sum(residual**2, axis=2))))
 
     # --- gates ---------------------------------------------------------------------------------------
 
     def _gate(self, T_world_camera: np.ndarray, method: str, used: np.ndarray, *,
-              residual_rms_m: float = float("nan")) -> _Estimate | _Failure:
+              residual_rms_m: float = float("nan"), camera: np.ndarray | None = None,
+              reprojection_rms_px: float | None = None) -> _Estimate | _Failure:
+        """Gate a pose. ``camera`` (U, 4, 3): the used markers' corners in the camera frame at that pose, and
+        their RMS reprojection error, where the caller has them."""
         p = self.params
-        if not np.all(np.isfinite(T_world_camera)):
+        if not math.isfinite(float(T_world_camera.sum())):
             return _Failure(f"{method}: non-finite pose")
-        T_camera_world = _inverse(T_world_camera)
-        camera = _to_camera_from(T_camera_world, self.world[used])
-        if np.any(camera[..., 2] < p.min_z_m):
+        if camera is None:
+            camera = _to_camera_from(_inverse(T_world_camera), self.world[used])
+        if camera[..., 2].min() < p.min_z_m:
             return _Failure(f"{method}: pose puts markers behind the camera")
-        errors = self._marker_reprojection(T_camera_world)[used]
-        reprojection = float(np.sqrt(np.mean(errors**2)))
+        reprojection = reprojection_rms_px
+        if reprojection is None:
+            offset = self.camera.undistorted_px(camera) - (self.pixels if len(camera) == len(used)
+                                                           else self.pixels[used])
+            reprojection = _rms(np.sqrt((offset * offset).reshape(-1, 8).sum(axis=1) * 0.25))
+        if not math.isfinite(reprojection):  # a corner without an image position counts as infinitely off
+            reprojection = math.inf
         if not reprojection <= p.max_reprojection_rms_px:
             return _Failure(f"{method}: reprojection error {reprojection:.1f} px RMS exceeds "
                             f"{p.max_reprojection_rms_px:.1f} px")
         return _Estimate(T_world_camera, method, used, residual_rms_m, reprojection)
-
-
-def _refine(T_camera_world, world, pixels, z_observed, image_markers, depth_markers, K, noise: "_Noise", *,
-            rounds: int, iterations: int = 2):
-    """Weighted Gauss–Newton on ``T_camera_world``: reprojection residuals / σ_px plus depth residuals / σ_z.
-
-    The update perturbs camera-frame points, ``X ← X + δθ × X + δt``, with the analytic Jacobian of the pinhole
-    projection. ``noise`` gives σ_px and the factor on each corner's depth σ; after each round both are rescaled
-    by their group's normalised residuals (variance component estimation), so whichever of image and depth is the
-    more precise in these frames carries the more weight. Returns the pose and the updated noise, or None.
-    """
-    X_world = world[image_markers].reshape(-1, 3)
-    uv = pixels[image_markers].reshape(-1, 2)
-    depth_rows = np.repeat(depth_markers[image_markers], 4)
-    z_obs = z_observed[image_markers].reshape(-1)[depth_rows]
-    sigma_fit = noise.depth_sigma_m[image_markers].reshape(-1)[depth_rows]
-    sigma_px, depth_factor = noise.pixel_sigma_px, noise.depth_factor
-    n_px, n_z = 2 * len(uv), int(depth_rows.sum())
-    # Degrees of freedom shared out in proportion: each group loses its share of the 6 pose parameters.
-    dof = max(n_px + n_z - 6, 1) / (n_px + n_z)
-    T = T_camera_world
-    for _ in range(rounds):
-        T = _gauss_newton(T, X_world, uv, depth_rows, z_obs, K, sigma_px, sigma_fit * depth_factor, iterations)
-        if T is None:
-            return None
-        camera = X_world @ T[:3, :3].T + T[:3, 3]
-        projected = camera[:, :2] / camera[:, 2:3] * (K[0, 0], K[1, 1]) + K[:2, 2]
-        v_px = np.sum(((projected - uv) / sigma_px) ** 2) / (n_px * dof)
-        sigma_px *= float(np.sqrt(np.clip(v_px, 1e-4, 1e4)))
-        if n_z:
-            v_z = np.sum(((camera[depth_rows, 2] - z_obs) / (sigma_fit * depth_factor)) ** 2) / (n_z * dof)
-            depth_factor *= float(np.sqrt(np.clip(v_z, 1e-4, 1e4)))
-    return T, replace(noise, pixel_sigma_px=sigma_px, depth_factor=depth_factor)
 
 
 @dataclass(frozen=True)
@@ -780,63 +854,167 @@ class _Noise:
 
     pixel_sigma_px: float
     depth_factor: float
-    depth_sigma_m: np.ndarray | None = None  # (M, 4) this frame's plane-fit σ
 
 
-def _gauss_newton(T_camera_world, X_world, uv, depth_rows, z_obs, K, sigma_px, sigma_z, iterations):
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    R, t = T_camera_world[:3, :3].copy(), T_camera_world[:3, 3].copy()
-    zeros = np.zeros(len(X_world))
-    ones = np.ones(int(depth_rows.sum()))
+def _refine(T_camera_world, world_h, pixels, depth: _MarkerDepth, image_markers, depth_markers, camera: _Pinhole,
+            noise: _Noise, *, rounds: int, iterations: int = 2):
+    """Weighted Gauss–Newton on ``T_camera_world``: reprojection residuals / σ_px of the markers
+    ``image_markers`` plus depth residuals / σ_z of the markers ``depth_markers`` (a subset).
+
+    The update perturbs camera-frame points, ``X ← X + δθ × X + δt``, with the analytic Jacobian of the pinhole
+    projection. ``noise`` gives σ_px and the factor on each corner's depth σ (``depth.sigma_m``); after each
+    round both are rescaled by their group's normalised residuals (variance component estimation), so whichever
+    of image and depth is the more precise in these frames carries the more weight.
+
+    Returns the pose, the updated noise, and at the pose the image markers' corners in the camera frame
+    (U, 4, 3), their RMS reprojection error and the depth markers' RMS 3D corner residual; or None.
+    """
+    observed, sigma_fit = depth.corners_camera_m, depth.sigma_m
+    if image_markers.all():
+        Xh, uv, depth_of_image = world_h.reshape(-1, 4), pixels.reshape(-1, 2), depth_markers
+    else:
+        Xh, uv = world_h[image_markers].reshape(-1, 4), pixels[image_markers].reshape(-1, 2)
+        depth_of_image = depth_markers[image_markers]
+    if depth_of_image.all():
+        depth_rows = slice(None)  # a view, not a copy, of every point
+        if len(depth_of_image) < len(observed):
+            observed, sigma_fit = observed[depth_markers], sigma_fit[depth_markers]
+    else:
+        depth_rows = np.repeat(depth_of_image, 4)
+        observed, sigma_fit = observed[depth_markers], sigma_fit[depth_markers]
+    observed, sigma_fit = observed.reshape(-1, 3), sigma_fit.reshape(-1)
+    Xh_depth, z_obs = Xh[depth_rows], observed[:, 2]
+    sigma_px, depth_factor = noise.pixel_sigma_px, noise.depth_factor
+    n_px, n_z = 2 * len(uv), len(z_obs)
+    # Degrees of freedom shared out in proportion: each group loses its share of the 6 pose parameters.
+    dof = max(n_px + n_z - 6, 1) / (n_px + n_z)
+    uv_from_centre = uv - camera.centre
+    offsets_px = np.zeros((len(uv), 14))
+    depth_points = np.empty((n_z, 5))  # (x, y, z, 1, z_obs) / σ_z of the world points with depth
+    T = T_camera_world
+    for _ in range(rounds):
+        offsets_px[:, 6::7] = uv_from_centre / sigma_px
+        sigma_z = sigma_fit * depth_factor
+        inverse_sigma_z = 1.0 / sigma_z
+        np.multiply(Xh_depth, inverse_sigma_z[:, None], out=depth_points[:, :4])
+        np.multiply(z_obs, inverse_sigma_z, out=depth_points[:, 4])
+        T = _gauss_newton(T, Xh, _PIXEL_MAP * (camera.focal_columns / sigma_px), offsets_px, depth_points,
+                          iterations)
+        if T is None:
+            return None
+        points = Xh @ T[:3].T
+        offset = points[:, :2] / points[:, 2:3] * camera.focal - uv_from_centre  # projected − observed
+        squares = float((offset * offset).sum())
+        sigma_px *= math.sqrt(min(max(squares / (sigma_px * sigma_px) / (n_px * dof), 1e-4), 1e4))
+        residual = points[depth_rows] - observed
+        if n_z:
+            z_residual = residual[:, 2] / sigma_z
+            v_z = float((z_residual * z_residual).sum()) / (n_z * dof)
+            depth_factor *= math.sqrt(min(max(v_z, 1e-4), 1e4))
+    # Every marker has 4 corners: the RMS over markers of their RMS over corners is the RMS over corners.
+    reprojection = math.sqrt(squares / len(uv))
+    depth_rms = math.sqrt(float((residual * residual).sum()) / n_z)
+    return T, _Noise(sigma_px, depth_factor), points.reshape(-1, 4, 3), reprojection, depth_rms
+
+
+def _jacobian_maps():
+    """Linear maps that give Gauss–Newton's Jacobian rows, and residual, from a few products per iteration.
+
+    Pixel rows: the outer product of ``w = (a, b, 1, 1/z)`` with itself (16 features, a = x/z, b = y/z) times
+    ``_PIXEL_MAP``, its columns scaled by fx/σ (the first 7) and fy/σ (the last 7), gives per point u's Jacobian
+    row (columns δθ, δt) and u's residual, observed − projected, without its constant term; then the same for v.
+    u: (−ab, 1 + a², −b, 1/z, 0, −a/z | −a); v: (−(1 + b²), ab, a, 0, 1/z, −b/z | −b). Depth rows: the
+    homogeneous camera point (x, y, z, 1) times ``_DEPTH_MAP`` gives (y, −x, 0, 0, 0, 1 | −z).
+    """
+    a, b, one, inverse_z = range(4)
+    u_row = [((a, b, -1),), ((one, one, 1), (a, a, 1)), ((b, one, -1),), ((inverse_z, one, 1),), (),
+             ((a, inverse_z, -1),), ((a, one, -1),)]
+    v_row = [((one, one, -1), (b, b, -1)), ((a, b, 1),), ((a, one, 1),), (), ((inverse_z, one, 1),),
+             ((b, inverse_z, -1),), ((b, one, -1),)]
+    pixel = np.zeros((16, 14))
+    for first, row in ((0, u_row), (7, v_row)):
+        for column, terms in enumerate(row):
+            for i, j, sign in terms:
+                pixel[4 * i + j, first + column] = sign
+    depth = np.zeros((4, 7))
+    depth[1, 0], depth[0, 1], depth[3, 5], depth[2, 6] = 1, -1, 1, -1
+    return pixel, depth
+
+
+_PIXEL_MAP, _DEPTH_MAP = _jacobian_maps()
+
+
+def _gauss_newton(T_camera_world, Xh, pixel_map, offsets_px, depth_points, iterations):
+    """``iterations`` Gauss–Newton steps from ``T_camera_world``; the new pose, or None.
+
+    ``Xh`` (N, 4): homogeneous world points seen in the image; ``pixel_map`` (16, 14) and ``offsets_px`` (N, 14):
+    the map from their features to their weighted Jacobian rows and residuals (see :func:`_jacobian_maps`) and
+    the residuals' constant terms (columns 6 and 13). ``depth_points`` (D, 5): the homogeneous world points with
+    depth and their observed z, divided by their depth σ. The Jacobian and residuals go into one (2N + D, 7)
+    array, whose Gram matrix is at once JᵀJ and Jᵀr: on a few dozen points the count of numpy calls, not the
+    arithmetic, is the cost.
+    """
+    n = len(Xh)
+    system = np.empty((2 * n + len(depth_points), 7))
+    pixel_rows, depth_rows = system[:2 * n].reshape(n, 14), system[2 * n:]
+    depth_map = np.zeros((5, 7))
+    depth_map[4, 6] = 1.0  # + z_obs / σ_z
+    T = T_camera_world.copy()
     for _ in range(iterations):
-        X = X_world @ R.T + t
-        x, y, z = X.T
-        if np.any(z <= 0):
+        X = Xh @ T.T  # (x, y, z, 1), camera frame
+        z = X[:, 2:3]
+        if z.min() <= 0:
             return None
-        a, b = x / z, y / z
-        # Jacobians of u, v and z for the perturbation X ← X + δθ × X + δt, columns (δθ, δt).
-        J_u = np.column_stack([-fx * a * b, fx * (1 + a * a), -fx * b, fx / z, zeros, -fx * a / z])
-        J_v = np.column_stack([-fy * (1 + b * b), fy * a * b, fy * a, zeros, fy / z, -fy * b / z])
-        J_z = np.column_stack([y[depth_rows], -x[depth_rows], zeros[depth_rows], zeros[depth_rows],
-                               zeros[depth_rows], ones])
-        J = np.concatenate([J_u / sigma_px, J_v / sigma_px, J_z / sigma_z[:, None]])
-        r = np.concatenate([(fx * a + cx - uv[:, 0]) / sigma_px, (fy * b + cy - uv[:, 1]) / sigma_px,
-                            (z[depth_rows] - z_obs) / sigma_z])
-        H = J.T @ J
-        if not np.all(np.isfinite(H)):
-            return None
-        delta = -np.linalg.solve(H, J.T @ r)  # a singular H (degenerate geometry) raises LinAlgError
-        dR = cv2.Rodrigues(delta[:3])[0]
-        R, t = dR @ R, dR @ t + delta[3:]
-        if np.abs(delta[:3]).max() < 1e-8 and np.abs(delta[3:]).max() < 1e-7:
+        w = X / z
+        np.matmul((w[:, :, None] * w[:, None, :]).reshape(n, 16), pixel_map, pixel_rows)
+        pixel_rows += offsets_px
+        np.matmul(T.T, _DEPTH_MAP, depth_map[:4])
+        np.matmul(depth_points, depth_map, depth_rows)
+        gram = system.T @ system
+        # A non-finite or singular system (degenerate geometry) makes no step: None, or LinAlgError as from
+        # numpy.linalg.solve; either way the caller keeps its start.
+        solved, step = cv2.solve(gram[:6, :6], gram[:6, 6:], flags=cv2.DECOMP_LU)
+        if not solved:
+            raise np.linalg.LinAlgError("Singular matrix")
+        step = step.reshape(6)
+        T[:3] = cv2.Rodrigues(step[:3])[0] @ T[:3]
+        T[:3, 3] += step[3:]
+        d = step.tolist()
+        if max(abs(d[0]), abs(d[1]), abs(d[2])) < 1e-8 and max(abs(d[3]), abs(d[4]), abs(d[5])) < 1e-7:
             break
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T if np.all(np.isfinite(T)) else None
+    return T if np.isfinite(T).all() else None
 
 
 # --- helpers ----------------------------------------------------------------------------------------
 
 
+def _duplicates(ids: list[int]) -> set[int]:
+    seen: set[int] = set()
+    return {i for i in ids if i in seen or seen.add(i)}
+
+
+def _median(values: list[float]) -> float:
+    """np.median of a short list, without its cost."""
+    values = sorted(values)
+    half = len(values) // 2
+    return values[half] if len(values) % 2 else (values[half - 1] + values[half]) / 2
+
+
+def _rms(values: np.ndarray) -> float:
+    """Root mean square of a 1D array (the same summation as np.mean)."""
+    return math.sqrt(float((values * values).sum()) / len(values))
+
+
 def _inverse(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform built here (no validation: ``shared.geometry.invert_transform`` checks its
-    input, which costs more than the inversion)."""
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
-def _rows_of(corners: MarkerCorners3D, rows: np.ndarray) -> MarkerCorners3D:
-    return MarkerCorners3D(corners.corners_camera_m[rows], corners.valid[rows],
-                           tuple(corners.reasons[i] for i in rows), corners.corner_depth_sigma_m[rows],
-                           corners.plane_rms_m[rows], corners.normals_camera[rows], corners.samples[rows])
-
-
-def _to_camera(T_world_camera: np.ndarray, points_world: np.ndarray) -> np.ndarray:
-    """World points (..., 3) in the camera frame, given ``T_world_camera``."""
-    R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
-    return (points_world - t) @ R
+    input, which costs more than the inversion; Python floats, as numpy's calls cost more on 4×4)."""
+    r00, r01, r02, x, r10, r11, r12, y, r20, r21, r22, z = T.ravel()[:12].tolist()
+    return np.array([
+        r00, r10, r20, -(r00 * x + r10 * y + r20 * z),
+        r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
+        r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
+        0.0, 0.0, 0.0, 1.0,
+    ]).reshape(4, 4)
 
 
 def _to_camera_from(T_camera_world: np.ndarray, points_world: np.ndarray) -> np.ndarray:
@@ -851,11 +1029,11 @@ def _transform_from_rvec(rvec, tvec) -> np.ndarray:
 
 
 def _is_finite_number(value) -> bool:
+    if type(value) is float:  # the usual frame time, without numpy's scalar call
+        return math.isfinite(value)
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
         and bool(np.isfinite(value))
 
 
 def _as_time(value) -> float:
     return float(value) if _is_finite_number(value) else float("nan")
-
-

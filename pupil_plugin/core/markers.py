@@ -150,7 +150,7 @@ def _gray_code(image: np.ndarray) -> int | None:
 # Side k of a quadrilateral runs from corner k to corner _NEXT[k]; corner k joins sides _PREV[k] and k.
 _NEXT = np.array([1, 2, 3, 0])
 _PREV = np.array([3, 0, 1, 2])
-_FLIP_Y = np.array([1.0, -1.0])  # (x, y) → (y, -x) after swapping the axes: a quarter turn
+_FLIP_Y = np.array([1.0, -1.0])  # with x and y swapped, (dx, dy) becomes (dy, -dx): a quarter turn
 
 
 def refine_corners(image: np.ndarray, corners_px, *, search_px: float = 2.5, samples_per_side: int = 6,
@@ -197,14 +197,15 @@ class _Profiles:
     fractions: np.ndarray  # (S,) along each side
     offsets: np.ndarray  # (K,) across it, in units of the search length, -1 … 1
     before: np.ndarray  # (K,) offsets[k - 1] (NaN for k = 0)
-    index: np.ndarray  # (K,) 0 … K - 1
+    after: np.ndarray  # (K, K) bool: [j, k] = k > j
 
 
 @functools.lru_cache(maxsize=16)
 def _profiles(samples_per_side: int, steps: int) -> _Profiles:
     offsets = np.linspace(-1.0, 1.0, steps + 1)
+    index = np.arange(steps + 1)
     profiles = _Profiles(np.linspace(0.15, 0.85, samples_per_side), offsets, np.concatenate([[np.nan], offsets[:-1]]),
-                         np.arange(steps + 1))
+                         index > index[:, None])
     for array in vars(profiles).values():
         array.setflags(write=False)
     return profiles
@@ -248,7 +249,7 @@ def _refine(image: np.ndarray, corners: np.ndarray, search: np.ndarray, samples_
     # First crossing of the half level going outwards from the darkest sample: black border to white margin.
     darkest = (along == low[:, None]).argmax(axis=1)  # the first of the darkest
     above = along >= ((level2 + 1) >> 1).astype(np.uint8)[:, None]
-    above &= grid.index > darkest[:, None]
+    above &= grid.after[darkest]
     crossing = above.argmax(axis=1)  # 0: none (no sample up to the darkest is past it)
     ok = (crossing > 0) & (high - low >= min_contrast)
     i1 = np.maximum(crossing, 1)
@@ -259,8 +260,8 @@ def _refine(image: np.ndarray, corners: np.ndarray, search: np.ndarray, samples_
     shift = (grid.before[i1] + t * (grid.offsets[1] - grid.offsets[0])).reshape(per_side, n, 4) * search[:, None]
     edges = centres + outward[:, None] * shift  # (2, S, N, 4)
     lines, fitted = _fit_lines(edges.reshape(2, per_side, -1), ok.reshape(per_side, -1))
-    lines = lines.reshape(3, n, 4)
-    refined = _intersect(lines[:, :, _PREV], lines)  # corner k joins side k - 1 and side k
+    lines = lines.reshape(n, 4, 3)
+    refined = _intersect(np.stack([lines[:, _PREV], lines], axis=2))  # corner k joins side k - 1 and side k
     moved = refined - corners
     distance = np.sqrt((moved * moved).sum(axis=2))
     # Each edge may move by up to search_px across itself, so a corner by up to about twice that (NaN fails too).
@@ -301,7 +302,7 @@ def _fit_lines(xy: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     Returns
     -------
-    lines : (3, L) float64
+    lines : (L, 3) float64
         ``a, b, c``.
     fitted : (L,) bool
         Whether the side kept 3 points.
@@ -321,7 +322,7 @@ def _fit_lines(xy: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _fit_once(xy: np.ndarray, used: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """Lines (3, L) through the ``used`` points (None: all) and the signed distances (S, L) of all points."""
+    """Lines (L, 3) through the ``used`` points (None: all) and the signed distances (S, L) of all points."""
     if used is None:  # weights of 1 would change none of the sums below
         mean = xy.sum(axis=1) / xy.shape[1]  # (2, L)
         d = xy - mean[:, None]
@@ -333,26 +334,27 @@ def _fit_once(xy: np.ndarray, used: np.ndarray | None) -> tuple[np.ndarray, np.n
         moments = ((weights * d)[:, None] * d).sum(axis=2)
     # The line runs along the scatter's major axis; its normal is the minor one.
     angle = 0.5 * np.arctan2(2.0 * moments[0, 1], moments[0, 0] - moments[1, 1])
-    lines = np.empty((3, len(angle)))
-    a, b, c = lines
+    lines = np.empty((len(angle), 3))
+    a, b, c = lines.T
     np.negative(np.sin(angle), out=a)
     np.cos(angle, out=b)
     np.add(a * mean[0], b * mean[1], out=c)
     return lines, a * d[0] + b * d[1]
 
 
-def _intersect(line_a: np.ndarray, line_b: np.ndarray) -> np.ndarray:
-    """Points (…, 2) where lines (3, …) ``a x + b y = c`` meet (NaN where near parallel).
+def _intersect(pairs: np.ndarray) -> np.ndarray:
+    """Points (…, 2) where two lines ``a x + b y = c`` meet, given as (…, 2, 3) rows ``a, b, c`` (NaN where near
+    parallel).
 
-    LAPACK's LU solve, not Cramer's rule: the same corners to the last bit as before this function was batched, so
-    that a localiser fed with them follows the same poses.
+    By LAPACK's LU solve, as ``np.linalg.solve`` does it for one pair, not by Cramer's rule: Cramer's rule differs in
+    the last bits, and a localiser's closed loop (pose, prediction, float32 profile positions) turns such
+    differences into visible ones within a few hundred frames.
     """
-    (a1, b1, _), (a2, b2, _) = line_a, line_b
-    safe = np.abs(a1 * b2 - b1 * a2) > 1e-9
-    normals = np.stack([line_a[:2], line_b[:2]]).transpose(2, 3, 0, 1)  # (…, 2, 2): one line per row
+    normals = pairs[..., :2]
+    safe = np.abs(normals[..., 0, 0] * normals[..., 1, 1] - normals[..., 0, 1] * normals[..., 1, 0]) > 1e-9
     if not safe.all():
         normals = np.where(safe[..., None, None], normals, np.eye(2))
-    points = np.linalg.solve(normals, np.stack([line_a[2], line_b[2]], axis=-1)[..., None])[..., 0]
+    points = np.linalg.solve(normals, pairs[..., 2:])[..., 0]
     return points if safe.all() else np.where(safe[..., None], points, np.nan)
 
 

@@ -190,3 +190,72 @@ def test_bad_arguments_raise():
         MarkerDepthParams(grid=2)
     with pytest.raises(ValueError):
         MarkerDepthParams(min_depth_m=3.0, max_depth_m=2.0)
+
+
+def _scene(intrinsics, rng):
+    """Depth (float32) of a tilted table with noise, holes and a misaligned strip of background, and the pixel
+    corners of markers on it: several sizes, one partly off the image, one with NaN corners."""
+    normal = unit([0.05, -0.6, -1.0])
+    on_plane = np.array([0.0, 0.0, 1.9])
+    sizes = np.array([SIZE_M, SIZE_M, 0.04, 0.08, SIZE_M, SIZE_M, SIZE_M])
+    centres = [np.array(c) for c in ([-0.3, -0.15, 1.8], [0.25, 0.1, 2.0], [0.0, 0.2, 2.2], [-0.2, 0.25, 2.1],
+                                     [0.35, -0.2, 1.85], [0.0, 0.0, 1.9], [0.1, -0.1, 1.9])]
+    centres = [c - ((c - on_plane) @ normal) * normal for c in centres]
+    corners_m = np.array([marker_on_plane(c, normal, size_m=s, spin_deg=rng.uniform(0, 90))
+                          for c, s in zip(centres, sizes)])
+    depth = plane_depth(intrinsics, on_plane, normal, depth_px_per_color_px=0.6)
+    depth += rng.normal(0, 0.004, depth.shape).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    pixels = corners_px(intrinsics, corners_m)
+    x0, y0 = np.floor(pixels[1].min(axis=0)).astype(int)
+    x1, y1 = np.ceil(pixels[1].max(axis=0)).astype(int)
+    depth[y0:y1, x0:(x0 + x1) // 2] += 0.25  # background seen through the marker's left half
+    pixels[4] += [intrinsics.width - pixels[4, :, 0].mean(), 0.0]  # half off the right edge
+    pixels[6, 2] = np.nan
+    return depth, pixels, sizes, np.repeat(normal[None], len(sizes), axis=0)
+
+
+@pytest.mark.parametrize("intrinsics", [INTRINSICS, PINHOLE], ids=["distorted", "pinhole"])
+@pytest.mark.parametrize("hints", ["none", "undistorted", "normals"])
+def test_all_markers_at_once_equal_one_marker_at_a_time(intrinsics, hints):
+    # The oracle: the same algorithm written marker by marker (least squares per iteration, medians by sorting,
+    # each sample's ray undistorted by OpenCV, image normals by solvePnPGeneric), the benchmark's baseline.
+    from benchmarks.bench_marker_depth import per_marker_corners_3d
+
+    depth, pixels, sizes, normals = _scene(intrinsics, np.random.default_rng(3))
+    kwargs = {}
+    if hints == "undistorted":
+        kwargs["undistorted_px"] = np.where(np.isfinite(pixels), intrinsics.undistort_pixels(
+            np.nan_to_num(pixels).reshape(-1, 2)).reshape(pixels.shape), np.nan)
+    elif hints == "normals":
+        normals[3] = np.nan  # unknown: checked against the image's normals
+        kwargs["expected_normals_camera"] = normals
+    ours = marker_corners_3d(depth, pixels, intrinsics, sizes, **kwargs)
+    oracle = per_marker_corners_3d(depth, pixels, intrinsics, sizes, **kwargs)
+    assert ours.reasons == oracle.reasons
+    assert ours.valid.tolist() == oracle.valid.tolist()
+    assert ours.valid.sum() >= 4 and "not finite" in ours.reasons[6] and "inconsistent" in ours.reasons[1]
+    np.testing.assert_array_equal(ours.samples, oracle.samples)
+    valid = ours.valid
+    np.testing.assert_allclose(ours.corners_camera_m[valid], oracle.corners_camera_m[valid], rtol=1e-9, atol=0)
+    np.testing.assert_allclose(ours.corner_depth_sigma_m[valid], oracle.corner_depth_sigma_m[valid], rtol=1e-8)
+    np.testing.assert_allclose(ours.plane_rms_m[valid], oracle.plane_rms_m[valid], rtol=1e-9)
+    np.testing.assert_allclose(ours.normals_camera[valid], oracle.normals_camera[valid], rtol=0, atol=1e-10)
+    assert np.all(np.isnan(ours.corners_camera_m[~valid])) and np.all(np.isnan(ours.corner_depth_sigma_m[~valid]))
+
+
+def test_a_marker_without_area_is_rejected_without_failing_the_others():
+    # All samples of a marker shrunk to the principal point have the ray (0, 0, 1): the plane's normal matrix is
+    # singular. That marker is rejected; the others get what they get alone.
+    intrinsics = CameraIntrinsics.from_fov(1281, 721, 69.4)
+    assert (intrinsics.cx, intrinsics.cy) == (640.0, 360.0)
+    normal = unit([0.0, -0.6, -1.0])
+    good = np.array([marker_on_plane(np.array([x, 0.1, 2.0]), normal) for x in (-0.3, 0.3)])
+    depth = plane_depth(intrinsics, np.array([0.0, 0.0, 2.0]), normal)
+    pixels = np.concatenate([corners_px(intrinsics, good[:1]), np.full((1, 4, 2), [640.0, 360.0]),
+                             corners_px(intrinsics, good[1:])])
+    result = marker_corners_3d(depth, pixels, intrinsics, SIZE_M, correction=DepthCorrection.identity())
+    alone = marker_corners_3d(depth, pixels[[0, 2]], intrinsics, SIZE_M, correction=DepthCorrection.identity())
+    assert result.valid.tolist() == [True, False, True] and result.reasons[1]
+    np.testing.assert_allclose(result.corners_camera_m[[0, 2]], alone.corners_camera_m, rtol=1e-12)
+    np.testing.assert_allclose(result.corner_depth_sigma_m[[0, 2]], alone.corner_depth_sigma_m, rtol=1e-12)

@@ -6,9 +6,13 @@ holes). So we do not read depth at the corners: we sample a grid of depth pixels
 
 A plane ``n·X = d`` seen through normalised image coordinates ``(x, y)`` (ray ``(x, y, 1)``) has inverse depth
 ``1/z = (n_x x + n_y y + n_z) / d``: affine in ``(x, y)``. The fit is therefore a small weighted linear least
-squares per marker, run for all markers at once and iteratively reweighted (Tukey biweight) so holes, flying
-pixels and a patch of background do not drag it. Over a 5.6 cm marker ``z`` is nearly constant, so fitting inverse
-depth weighs the samples as fitting depth would.
+squares per marker, iteratively reweighted (Tukey biweight) so holes, flying pixels and a patch of background do
+not drag it. Over a 5.6 cm marker ``z`` is nearly constant, so fitting inverse depth weighs the samples as fitting
+depth would.
+
+All markers are fitted at once, their samples in one (markers, samples) array: a frame's dozen or two markers
+cost a few dozen numpy calls, not a few dozen per marker. Every weighted sum of an iteration is one matrix product
+(see ``_PlaneFit``), the medians come from one sort, the small systems from one stacked solve.
 
 A marker is rejected, with a reason, when its depth is missing or too sparse, when the plane explains too few
 samples or explains them badly, when the plane's normal disagrees with the orientation the marker's image shows,
@@ -18,6 +22,7 @@ or when the 3D square it yields is not the size of the marker.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -164,114 +169,118 @@ def marker_corners_3d(depth_m, corners_px, intrinsics: CameraIntrinsics, marker_
     if corners.ndim != 3 or corners.shape[1:] != (4, 2):
         raise ValueError(f"corners_px must have shape (N, 4, 2), got {corners.shape}")
     n = len(corners)
-    size = np.broadcast_to(np.asarray(marker_size_m, dtype=np.float64), (n,))
-    if not (np.all(np.isfinite(size)) and np.all(size > 0)):
-        raise ValueError(f"marker sizes must be positive, got {np.asarray(marker_size_m).tolist()}")
-    if n == 0:
+    size = np.asarray(marker_size_m, dtype=np.float64)
+    if size.shape != (n,):
+        size = np.broadcast_to(size, (n,))
+    if n == 0 or not (size.min() > 0 and size.max() < np.inf):
+        if not (np.all(np.isfinite(size)) and np.all(size > 0)):
+            raise ValueError(f"marker sizes must be positive, got {np.asarray(marker_size_m).tolist()}")
         return _empty()
-    reasons = [""] * n
-
-    def reject(mask, message):
-        for i in np.flatnonzero(mask):
-            if not reasons[i]:
-                reasons[i] = message(i)
-
-    finite = np.all(np.isfinite(corners), axis=(1, 2))
-    reject(~finite, lambda i: "corner pixels are not finite")
-    corners = np.where(finite[:, None, None], corners, 0.0)
-
-    # --- sample the marker's interior ---------------------------------------------------------------
-    g = params.grid
-    sample_px = quad_lattice(g, params.sample_scale) @ corners  # (N, S, 2)
-    cols = np.rint(sample_px[..., 0]).astype(np.intp)
-    rows = np.rint(sample_px[..., 1]).astype(np.intp)
-    inside = (cols >= 0) & (cols < intrinsics.width) & (rows >= 0) & (rows < intrinsics.height) & finite[:, None]
-    np.clip(cols, 0, intrinsics.width - 1, out=cols)
-    np.clip(rows, 0, intrinsics.height - 1, out=rows)
-    z = correction.apply(np.where(inside, depth[rows, cols], 0.0))
-    has_depth = inside & (z >= params.min_depth_m) & (z <= params.max_depth_m)
-    samples = has_depth.sum(axis=1)
-    reject(samples < params.min_valid_fraction * g * g,
-           lambda i: f"depth missing: {samples[i]} of {g * g} samples inside the marker have depth")
-
-    # --- robust plane in inverse depth --------------------------------------------------------------
-    rays = _pixel_rays(intrinsics, cols, rows)
-    z = np.where(has_depth, z, 1.0)
-    inv_z = 1.0 / z
-    # Start from the median depth, a plane facing the camera: least squares would start wherever a patch of
-    # background drags it and reweighting would not recover. The marker's own tilt spans a few centimetres,
-    # within the first, wide Tukey window.
-    plane = np.zeros((n, 3))
-    plane[:, 2] = 1.0 / _masked_median(z, has_depth).clip(1e-6)
-    for _ in range(_IRLS_ITERATIONS):
-        residual_m, scale, weights = _reweight(rays, z, plane, has_depth, params.residual_floor_m)
-        plane = _weighted_plane(rays, inv_z, weights)
-    residual_m, scale, weights = _reweight(rays, z, plane, has_depth, params.residual_floor_m)
+    finite = None  # all
+    if not math.isfinite(np.add.reduce(corners, axis=None)):
+        finite = np.isfinite(corners).all(axis=(1, 2))
+        corners = np.where(finite[:, None, None], corners, 0.0)
+    lattice = _lattice(intrinsics, params.grid, params.sample_scale)
+    fit = _PlaneFit(depth, corners, finite, lattice, correction, params)
+    plane, squared, cut, weights = fit.run()
     inliers = weights > 0
-    n_inliers = inliers.sum(axis=1)
-    inlier_fraction = n_inliers / np.maximum(samples, 1)
-    reject(inlier_fraction < params.min_inlier_fraction,
-           lambda i: f"depth inconsistent: the plane fits {inlier_fraction[i]:.0%} of the marker's samples")
-    plane_rms = np.sqrt(np.sum(np.where(inliers, residual_m, 0.0) ** 2, axis=1) / np.maximum(n_inliers, 1))
+    n_inliers = np.add.reduce(inliers, axis=1)
+    inlier_fraction = n_inliers / np.maximum(fit.samples, 1)
+    plane_rms = np.sqrt(np.add.reduce(np.where(inliers, squared, 0.0), axis=1) / np.maximum(n_inliers, 1))
 
     # --- corners on the plane -----------------------------------------------------------------------
     if undistorted_px is None:
         corner_rays = intrinsics.rays(corners.reshape(-1, 2)).reshape(n, 4, 3)
     else:
         undistorted = np.asarray(undistorted_px, dtype=np.float64).reshape(n, 4, 2)
-        corner_rays = np.concatenate([(undistorted - (intrinsics.cx, intrinsics.cy)) / (intrinsics.fx, intrinsics.fy),
-                                      np.ones((n, 4, 1))], axis=2)
+        corner_rays = np.concatenate([(undistorted - lattice.principal_px) / lattice.focal_px, _ones(n)], axis=2)
     corner_inv_z = np.matmul(corner_rays, plane[:, :, None])[..., 0]
-    reject(np.any(~(corner_inv_z > 0), axis=1), lambda i: "depth plane does not face the camera at the corners")
-    corner_z = 1.0 / np.where(corner_inv_z > 0, corner_inv_z, np.inf)
+    facing = corner_inv_z > 0
+    corner_z = 1.0 / np.where(facing, corner_inv_z, np.inf)
     points = corner_rays * corner_z[..., None]
-    mean_z = corner_z.mean(axis=1)
+    mean_z = corner_z @ _QUARTERS
     rms_limit = params.max_plane_rms_m[0] + params.max_plane_rms_m[1] * mean_z**2
-    reject(plane_rms > rms_limit,
-           lambda i: f"depth too noisy: {plane_rms[i] * 1000:.1f} mm RMS off the plane at "
-                     f"{mean_z[i]:.2f} m (limit {rms_limit[i] * 1000:.1f} mm)")
+    normals = plane / -np.maximum(np.sqrt(np.einsum("nd,nd->n", plane, plane)), 1e-12)[:, None]
+    cosines = _normal_cosines(normals, corners, finite, intrinsics, size, undistorted_px, expected_normals_camera)
+    angle_deg = np.degrees(np.arccos(np.minimum(np.fmax(cosines, -1.0), 1.0)))  # NaN (nothing to compare): 180
+    step = np.matmul(_SIDE_STEPS, points)
+    sides = np.sqrt(np.einsum("nkd,nkd->nk", step, step)) @ _QUARTERS
 
-    normals = -plane / np.linalg.norm(plane, axis=1, keepdims=True).clip(1e-12)
-    candidates = np.full((n, 2, 3), np.nan)
-    if expected_normals_camera is not None:
-        candidates[:, 0] = np.asarray(expected_normals_camera, dtype=np.float64).reshape(n, 3)
-    unknown = ~np.all(np.isfinite(candidates[:, 0]), axis=1) & finite
-    if np.any(unknown):
-        undistorted = (intrinsics.undistort_pixels(corners[unknown].reshape(-1, 2)).reshape(-1, 4, 2)
-                       if undistorted_px is None else np.asarray(undistorted_px, dtype=np.float64)[unknown])
-        candidates[unknown] = _image_normals(undistorted, intrinsics, size[unknown])
-    cosines = np.nan_to_num(np.einsum("nd,njd->nj", normals, candidates), nan=-1.0).max(axis=1)
-    angle_deg = np.degrees(np.arccos(np.clip(cosines, -1.0, 1.0)))
-    reject(angle_deg > params.max_normal_angle_deg,
-           lambda i: f"depth plane tilted {angle_deg[i]:.0f} deg from the marker's image")
-    sides = np.linalg.norm(points - np.roll(points, -1, axis=1), axis=2).mean(axis=1)
-    size_error = sides / size - 1.0
-    reject(~(np.abs(size_error) <= params.max_size_error),
-           lambda i: f"3D square is {sides[i] * 100:.1f} cm across, the marker {size[i] * 100:.1f} cm")
-
-    sigma = _corner_depth_sigma(rays, weights, scale, corner_rays, corner_z)
-    valid = np.array([not r for r in reasons])
+    # Passed, in the order of the checks: a marker's reason is the first check it fails.
+    passed = np.empty((7, n), bool)
+    passed[0] = True if finite is None else finite
+    np.greater_equal(fit.samples, params.min_valid_fraction * params.grid**2, out=passed[1])
+    np.greater_equal(inlier_fraction, params.min_inlier_fraction, out=passed[2])
+    np.logical_and.reduce(facing, axis=1, out=passed[3])
+    np.less_equal(plane_rms, rms_limit, out=passed[4])
+    np.less_equal(angle_deg, params.max_normal_angle_deg, out=passed[5])
+    np.less_equal(np.abs(sides / size - 1.0), params.max_size_error, out=passed[6])
+    valid = np.logical_and.reduce(passed, axis=0)
+    every = valid.all()
+    reasons = [""] * n
+    if not every:
+        for i in np.flatnonzero(~valid).tolist():
+            reasons[i] = _reason(int(np.argmin(passed[:, i])), i, fit.samples, params.grid**2, inlier_fraction,
+                                 plane_rms, mean_z, rms_limit, angle_deg, sides, size)
+    sigma = _corner_depth_sigma(fit.normal_matrix(weights), cut, corner_rays, corner_z, mean_z)
     return MarkerCorners3D(
-        corners_camera_m=np.where(valid[:, None, None], points, np.nan),
+        corners_camera_m=points if every else np.where(valid[:, None, None], points, np.nan),
         valid=valid,
         reasons=tuple(reasons),
-        corner_depth_sigma_m=np.where(valid[:, None], sigma, np.nan),
+        corner_depth_sigma_m=sigma if every else np.where(valid[:, None], sigma, np.nan),
         plane_rms_m=plane_rms,
         normals_camera=normals,
-        samples=samples.astype(np.int64),
+        samples=fit.samples.astype(np.int64),
     )
 
 
-def _reweight(rays, z, plane, has_depth, floor_m):
-    """Residuals (N, S) in metres, their robust scale (N,) and Tukey weights (N, S) for a plane."""
-    residual = _depth_residual(rays, z, plane, has_depth)
-    scale = np.maximum(1.4826 * _masked_median(np.abs(residual), has_depth), floor_m)
-    return residual, scale, _tukey(residual / scale[:, None]) * has_depth
+_QUARTERS = np.full(4, 0.25)  # the mean of four
+# The sides of a quadrilateral from its corners (ArUco order): the next corner minus this one.
+_SIDE_STEPS = np.roll(np.eye(4), 1, axis=1) - np.eye(4)
+# Rows of the sample features (see ``_PlaneFit``) whose weighted sums make up ``Σ w rayᵢ rayⱼ`` for rays
+# ``(x, y, 1)``, row by row, and those of ``Σ w ray / z``.
+_NORMAL_ENTRIES = np.array([3, 4, 0, 4, 5, 1, 0, 1, 2])
+_RHS_ENTRIES = slice(6, 9)
+_TUKEY_C2 = _TUKEY_C**2
 
 
-def _empty() -> MarkerCorners3D:
-    return MarkerCorners3D(np.zeros((0, 4, 3)), np.zeros(0, bool), (), np.zeros(0), np.zeros(0), np.zeros((0, 3)),
-                           np.zeros(0, np.int64))
+@dataclass(frozen=True)
+class _Lattice:
+    """What sampling markers on one camera's image takes, computed once per camera and sampling grid."""
+
+    weights_t: np.ndarray  # (4, S) bilinear weights of the samples over a marker's corners
+    width: int
+    height: int
+    ray_xy: np.ndarray | None  # (H·W, 2) float32 normalised coordinates of every pixel, if the camera distorts
+    x_of_col: np.ndarray  # (W,) float64 normalised x of each column, if it does not
+    y_of_row: np.ndarray  # (H,) float64
+    principal_px: np.ndarray  # (2,) cx, cy
+    focal_px: np.ndarray  # (2,) fx, fy
+
+
+_LATTICES: dict = {}
+
+
+def _lattice(intrinsics: CameraIntrinsics, grid: int, scale: float) -> _Lattice:
+    # By identity: a caller keeps its intrinsics, and hashing them (their arrays) takes longer than the rest.
+    key = (id(intrinsics), grid, scale)
+    known = _LATTICES.get(key)
+    if known is not None and known[0] is intrinsics:
+        return known[1]
+    if len(_LATTICES) >= 8:
+        _LATTICES.clear()
+    lattice = _Lattice(
+        weights_t=np.ascontiguousarray(quad_lattice(grid, scale).T),
+        width=intrinsics.width,
+        height=intrinsics.height,
+        ray_xy=_ray_map(intrinsics).reshape(-1, 2) if intrinsics.has_distortion else None,
+        x_of_col=(np.arange(intrinsics.width) - intrinsics.cx) / intrinsics.fx,
+        y_of_row=(np.arange(intrinsics.height) - intrinsics.cy) / intrinsics.fy,
+        principal_px=np.array([intrinsics.cx, intrinsics.cy]),
+        focal_px=np.array([intrinsics.fx, intrinsics.fy]),
+    )
+    _LATTICES[key] = (intrinsics, lattice)
+    return lattice
 
 
 @functools.lru_cache(maxsize=4)
@@ -284,63 +293,230 @@ def _ray_map(intrinsics: CameraIntrinsics) -> np.ndarray:
     return xy.reshape(intrinsics.height, intrinsics.width, 2)
 
 
-def _pixel_rays(intrinsics: CameraIntrinsics, cols, rows) -> np.ndarray:
-    """Rays ``(x, y, 1)`` (…, 3) through the centres of integer pixels (distorted image)."""
-    if intrinsics.has_distortion:
-        xy = _ray_map(intrinsics)[rows, cols].astype(np.float64)
+@functools.lru_cache(maxsize=64)
+def _row_starts(n: int, s: int) -> np.ndarray:
+    """Flat index (2n,) of the first element of each row of an (n, s) array, twice."""
+    return np.tile(np.arange(n) * s, 2)
+
+
+@functools.lru_cache(maxsize=64)
+def _ones(n: int) -> np.ndarray:
+    ones = np.ones((n, 4, 1))
+    ones.setflags(write=False)
+    return ones
+
+
+class _PlaneFit:
+    """The robust plane fit of all markers at once, on their samples padded to one (N, S) array.
+
+    Every weighted sum the fit takes (normal matrix, right-hand side) is one product of the weights with a stack
+    of per-sample features ``x, y, 1, x², xy, y², x/z, y/z, 1/z`` of the rays ``(x, y, 1)``. Samples without depth
+    have depth +inf: their squared residual is +inf (or NaN), which sorts last and weighs 0.
+    """
+
+    def __init__(self, depth, corners, finite, lattice: _Lattice, correction: DepthCorrection,
+                 params: MarkerDepthParams):
+        self._floor_m = params.residual_floor_m
+        # --- sample the marker's interior
+        n, s = len(corners), lattice.weights_t.shape[1]
+        # One product for all markers' columns and rows (N·2, 4) @ (4, S): the same sums as weights @ corners.
+        by_axis = np.ascontiguousarray(corners.transpose(0, 2, 1)).reshape(-1, 4) @ lattice.weights_t
+        pixel = np.rint(by_axis, out=by_axis).astype(np.intp).reshape(n, 2, s)
+        cols, rows = pixel[:, 0], pixel[:, 1]
+        unsigned = pixel.view(np.uintp)  # a negative index wraps round to a huge one
+        everywhere = (finite is None and np.maximum.reduce(unsigned[:, 0], axis=None) < lattice.width
+                      and np.maximum.reduce(unsigned[:, 1], axis=None) < lattice.height)
+        if not everywhere:
+            inside = (cols >= 0) & (cols < lattice.width) & (rows >= 0) & (rows < lattice.height)
+            if finite is not None:
+                inside &= finite[:, None]
+            np.clip(cols, 0, lattice.width - 1, out=cols)
+            np.clip(rows, 0, lattice.height - 1, out=rows)
+        flat = rows * lattice.width
+        flat += cols
+        raw = depth.reshape(-1).take(flat) if depth.flags.c_contiguous else depth[rows, cols]
+        z = correction.apply(raw if everywhere else np.where(inside, raw, 0.0))
+        has_depth = z >= params.min_depth_m
+        has_depth &= z <= params.max_depth_m
+        if not everywhere:
+            has_depth &= inside
+        self.samples = samples = np.add.reduce(has_depth, axis=1)
+        self._has_depth = has_depth
+        z = np.where(has_depth, z, np.inf)  # in the depth's precision, as is 1/z
+        self._z_native = z
+        self._z = z.astype(np.float64)
+
+        by_feature = np.empty((9, n, s))  # built feature by feature, then laid out marker by marker
+        if lattice.ray_xy is None:
+            lattice.x_of_col.take(cols, out=by_feature[0])
+            lattice.y_of_row.take(rows, out=by_feature[1])
+        else:
+            by_feature[:2] = lattice.ray_xy.take(flat, axis=0).transpose(2, 0, 1)
+        x, y = by_feature[0], by_feature[1]
+        by_feature[2] = 1.0
+        np.multiply(x, x, out=by_feature[3])
+        np.multiply(x, y, out=by_feature[4])
+        np.multiply(y, y, out=by_feature[5])
+        by_feature[8] = 1.0 / z
+        np.multiply(x, by_feature[8], out=by_feature[6])
+        np.multiply(y, by_feature[8], out=by_feature[7])
+        self._features = np.ascontiguousarray(by_feature.transpose(1, 0, 2))
+
+        # Sorted, a row's median sample is at a fixed index, and its last sample with depth must be finite.
+        last = samples - 1
+        self._none = None if last.min() >= 0 else samples == 0
+        if self._none is not None:
+            last[self._none] = 0
+        self._picks = _row_starts(n, s) + np.concatenate([last // 2, last])
+
+    def run(self):
+        """The plane (N, 3) ``p`` with ``1/z = p·(x, y, 1)``, the squared residuals (N, S) in m² (+inf or NaN
+        without depth), Tukey's cut-off (c s)² (N,) with c its constant and s = max(1.4826 median |r|, floor)
+        the residuals' scale, and the Tukey weights (N, S) times (c s)⁴. A marker whose plane is undetermined
+        (its samples do not span one) gets a NaN plane."""
+        # Start from the median depth, a plane facing the camera: least squares would start wherever a patch of
+        # background drags it and reweighting would not recover. The marker's own tilt spans a few centimetres,
+        # within the first, wide Tukey window.
+        ordered = self._z_native.copy()
+        ordered.sort(axis=1)
+        plane = np.zeros((len(self.samples), 3))
+        plane[:, 2] = 1.0 / np.maximum(self._median(ordered, check=False)[0], 1e-6)
+        with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a plane never reach it
+            for _ in range(_IRLS_ITERATIONS):
+                weights = self._reweight(plane)[2]
+                sums = np.matmul(self._features, weights[:, :, None])
+                plane = _each_or_nan(np.linalg.solve, self._normal_matrix(sums), sums[:, _RHS_ENTRIES])[..., 0]
+            return (plane,) + self._reweight(plane)
+
+    def normal_matrix(self, weights) -> np.ndarray:
+        """``Σ w rayᵢ rayᵢᵀ`` per marker (N, 3, 3); an empty marker gets the identity, so it stays solvable."""
+        return self._normal_matrix(np.matmul(self._features[:, :6], weights[:, :, None]))
+
+    def _normal_matrix(self, sums) -> np.ndarray:
+        normal = sums.take(_NORMAL_ENTRIES, axis=1).reshape(-1, 3, 3)
+        # A marker with samples always has weight (its median sample's is 0.96), so only one without can be empty.
+        if self._none is not None:
+            empty = sums[:, 3, 0] + sums[:, 5, 0] + sums[:, 2, 0] <= 0  # the trace
+            normal[empty] = np.eye(3)
+        return normal
+
+    def _median(self, ordered, *, check=True):
+        """Median (N,) of each row of ``ordered`` (N, S), sorted, over the samples with depth (0 for a row without
+        any), and whether every sample with depth is finite (if ``check``)."""
+        picks = ordered.reshape(-1).take(self._picks)
+        n = len(ordered)
+        if self._none is not None:
+            picks[:n][self._none] = 0.0
+        if not check:
+            return picks[:n], None
+        return picks[:n], math.isfinite(np.add.reduce(picks if self._none is None else picks[n:][~self._none]))
+
+    def _residuals(self, plane):
+        """(N, S) sample depth minus the plane's along the same ray, metres."""
+        residual = np.matmul(plane[:, None, :], self._features[:, :3])[:, 0]
+        np.divide(1.0, residual, out=residual)
+        np.subtract(self._z, residual, out=residual)
+        return residual
+
+    def _reweight(self, plane):
+        """Squared residuals, Tukey's cut-off and weights (see ``run``) for a plane."""
+        squared = np.square(self._residuals(plane))
+        ordered = squared.copy()
+        ordered.sort(axis=1)
+        middle, finite = self._median(ordered)
+        if not finite:  # a sample with depth the plane does not reach counts as lying on it
+            residual = self._residuals(plane)
+            residual[~np.isfinite(residual)] = 0.0
+            squared = np.where(self._has_depth, np.square(residual), np.inf)
+            ordered = squared.copy()
+            ordered.sort(axis=1)
+            middle = self._median(ordered)[0]
+        # Tukey's biweight (1 - min(|r| / (c s), 1)²)² of the residuals r, with the scale s = 1.4826 median |r| but
+        # at least the floor, times (c s)⁴, which changes no fit: (max((c s)² - r², 0))². fmax turns NaN into 0.
+        cut = np.maximum((_TUKEY_C2 * 1.4826**2) * middle, _TUKEY_C2 * self._floor_m**2)  # (c s)²
+        weights = np.subtract(cut[:, None], squared)
+        np.fmax(weights, 0.0, out=weights)
+        np.square(weights, out=weights)
+        return squared, cut, weights
+
+
+def _each_or_nan(solver, matrices, *rhs):
+    """``solver`` (np.linalg.solve or inv) on a stack of matrices, NaN for each singular one (a degenerate
+    quadrilateral: its samples at one point or on a line) rather than an error for all."""
+    try:
+        return solver(matrices, *rhs)
+    except np.linalg.LinAlgError:
+        out = np.full((rhs[0] if rhs else matrices).shape, np.nan)
+        for k, matrix in enumerate(matrices):
+            try:
+                out[k] = solver(matrix, *(r[k] for r in rhs))
+            except np.linalg.LinAlgError:
+                pass  # stays NaN
+        return out
+
+
+def _normal_cosines(normals, corners, finite, intrinsics, size, undistorted_px, expected_normals_camera):
+    """(N,) cosine between each depth plane's normal and the nearest normal expected of the marker, NaN if there
+    is none. ``finite``: which markers' corners are, None for all."""
+    n = len(normals)
+    if expected_normals_camera is None:
+        cosines = np.full(n, np.nan)
+        unknown = np.ones(n, bool) if finite is None else finite
     else:
-        xy = np.stack([(cols - intrinsics.cx) / intrinsics.fx, (rows - intrinsics.cy) / intrinsics.fy], axis=-1)
-    return np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+        expected = np.asarray(expected_normals_camera, dtype=np.float64).reshape(n, 3)
+        cosines = np.einsum("nd,nd->n", normals, expected)
+        unknown = None
+        if not math.isfinite(np.add.reduce(cosines)):
+            unknown = ~np.isfinite(expected).all(axis=1)
+            if finite is not None:
+                unknown &= finite
+    if unknown is not None and unknown.any():
+        undistorted = (intrinsics.undistort_pixels(corners[unknown].reshape(-1, 2)).reshape(-1, 4, 2)
+                       if undistorted_px is None else np.asarray(undistorted_px, dtype=np.float64)[unknown])
+        dots = np.einsum("nd,njd->nj", normals[unknown], _image_normals(undistorted, intrinsics, size[unknown]))
+        cosines[unknown] = np.fmax(dots[:, 0], dots[:, 1])  # fmax: a NaN (no normal) beside a number loses
+    return cosines
 
 
-def _normal_matrix(rays, weights) -> np.ndarray:
-    """``Σ w rayᵢ rayᵢᵀ`` per marker (N, 3, 3); an empty marker gets the identity, so it stays solvable."""
-    normal = np.matmul(rays.transpose(0, 2, 1) * weights[:, None, :], rays)
-    empty = np.trace(normal, axis1=1, axis2=2) <= 0
-    normal[empty] = np.eye(3)
-    return normal
+def _reason(check, i, samples, grid_samples, inlier_fraction, plane_rms, mean_z, rms_limit, angle_deg, sides, size):
+    """Why marker ``i`` failed check number ``check`` (in the order of ``marker_corners_3d``'s checks)."""
+    if check == 0:
+        return "corner pixels are not finite"
+    if check == 1:
+        return f"depth missing: {samples[i]} of {grid_samples} samples inside the marker have depth"
+    if check == 2:
+        return f"depth inconsistent: the plane fits {inlier_fraction[i]:.0%} of the marker's samples"
+    if check == 3:
+        return "depth plane does not face the camera at the corners"
+    if check == 4:
+        return (f"depth too noisy: {plane_rms[i] * 1000:.1f} mm RMS off the plane at "
+                f"{mean_z[i]:.2f} m (limit {rms_limit[i] * 1000:.1f} mm)")
+    if check == 5:
+        return f"depth plane tilted {angle_deg[i]:.0f} deg from the marker's image"
+    return f"3D square is {sides[i] * 100:.1f} cm across, the marker {size[i] * 100:.1f} cm"
 
 
-def _weighted_plane(rays, inv_z, weights) -> np.ndarray:
-    """Per marker, ``p`` minimising ``Σ w (rays·p − 1/z)²``; (N, 3)."""
-    rhs = np.matmul(rays.transpose(0, 2, 1), (weights * inv_z)[..., None])
-    return np.linalg.solve(_normal_matrix(rays, weights), rhs)[..., 0]
+def _empty() -> MarkerCorners3D:
+    return MarkerCorners3D(np.zeros((0, 4, 3)), np.zeros(0, bool), (), np.zeros(0), np.zeros(0), np.zeros((0, 3)),
+                           np.zeros(0, np.int64))
 
 
-def _depth_residual(rays, z, plane, mask) -> np.ndarray:
-    """Sample depth minus the plane's depth along the same ray, metres; 0 where ``mask`` is False."""
-    inv = np.matmul(rays, plane[..., None])[..., 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        residual = z - 1.0 / inv
-    return np.where(mask & np.isfinite(residual), residual, 0.0)
-
-
-def _masked_median(values, mask) -> np.ndarray:
-    """Median per row of ``values`` over ``mask`` (N,); 0 for a row without any."""
-    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
-    count = mask.sum(axis=1)
-    middle = ordered[np.arange(len(ordered)), np.maximum(count - 1, 0) // 2]
-    return np.where(count > 0, middle, 0.0)
-
-
-def _tukey(r) -> np.ndarray:
-    x = np.clip(np.abs(r) / _TUKEY_C, 0.0, 1.0)
-    return (1.0 - x**2) ** 2
-
-
-def _corner_depth_sigma(rays, weights, scale, corner_rays, corner_z) -> np.ndarray:
+def _corner_depth_sigma(normal, cut, corner_rays, corner_z, mean_z) -> np.ndarray:
     """Standard deviation (N, 4) of each corner's depth from the plane parameters' covariance.
 
-    Corners lie at the edge of the sampled square, so the plane's tilt uncertainty counts: a corner is about
-    2.6 times as uncertain as the plane's centre.
+    ``normal`` (N, 3, 3) and ``cut`` (N,) as the fit gives them: its weights times (c s)⁴ and (c s)². Corners lie
+    at the edge of the sampled square, so the plane's tilt uncertainty counts: a corner is about 2.6 times as
+    uncertain as the plane's centre.
     """
-    normal = _normal_matrix(rays, weights)
-    corner_z = np.where(np.isfinite(corner_z), corner_z, 0.0)  # rejected markers: any finite number will do
-    # Residual scale in inverse depth at this distance: δ(1/z) = δz / z².
-    sigma_inv = scale / np.maximum(corner_z.mean(axis=1), 1e-3) ** 2
-    covariance = np.linalg.inv(normal) * (sigma_inv**2)[:, None, None]
-    var_inv = np.einsum("nki,nij,nkj->nk", corner_rays, covariance, corner_rays)
-    return np.sqrt(np.clip(var_inv, 0.0, None)) * corner_z**2
+    if not math.isfinite(np.add.reduce(mean_z)):  # rejected markers: any finite number will do
+        corner_z = np.where(np.isfinite(corner_z), corner_z, 0.0)
+        mean_z = corner_z @ _QUARTERS
+    # The plane's covariance: (s / z̄²)² (c s)⁴ normal⁻¹, with s / z̄² the residual scale in inverse depth at the
+    # marker's distance (δ(1/z) = δz / z²) and (c s)⁴ the weights' factor; that is cut³ / (c² z̄⁴) normal⁻¹.
+    var_inv = np.einsum("nki,nij,nkj->nk", corner_rays, _each_or_nan(np.linalg.inv, normal), corner_rays)
+    np.maximum(var_inv, 0.0, out=var_inv)
+    var_inv *= (cut**3 / _TUKEY_C2 / np.maximum(mean_z, 1e-3) ** 4)[:, None]
+    return np.sqrt(var_inv) * corner_z**2
 
 
 def _image_normals(undistorted_px: np.ndarray, intrinsics: CameraIntrinsics, size_m: np.ndarray) -> np.ndarray:

@@ -60,6 +60,8 @@ QUICK: dict[str, list | dict] = {
     "bench_eye_events": ["--scenario", "marker-selection", "--scenario", "pick-and-place"],
     "bench_goal_latency": ["--quick"],
     "bench_localization": ["--speed", "--frames", "20"],
+    "bench_marker_tracking": ["--frames", "20"],
+    "bench_marker_depth": ["--frames", "20"],
     "bench_scaling": ["--quick"],
     "bench_replay": ["--duration", "10", "--no-profile"],
     "bench_end_to_end": ["--quick"],

@@ -314,9 +314,6 @@ def _window_candidates(depth: np.ndarray, window: tuple, ray: GazeRay, intrinsic
                        params: IntersectionParams, correction: DepthCorrection | None):
     """Pixels of ``window`` that may satisfy Eq. 5.1: a superset of those that do, row-major.
 
-    Float32 arithmetic with every threshold widened by a bound on its rounding error, so a point that Eq. 5.1
-    keeps in float64 is never dropped here (the exact test follows on the few that pass).
-
     Returns
     -------
     (flat, raw) or None
@@ -325,46 +322,53 @@ def _window_candidates(depth: np.ndarray, window: tuple, ray: GazeRay, intrinsic
     """
     x0, y0, x1, y1 = window
     raw = np.ascontiguousarray(depth[y0:y1, x0:x1])
+    planes = _ray_planes(intrinsics)
+    maybe = _maybe_near_the_ray(raw if raw.dtype == np.float32 else raw.astype(np.float32),
+                                planes.x[y0:y1, x0:x1], planes.y[y0:y1, x0:x1], ray, planes.max_norm, params,
+                                correction)
+    return None if maybe is None else (np.flatnonzero(maybe), raw)
+
+
+def _maybe_near_the_ray(measured: np.ndarray, x: np.ndarray, y: np.ndarray, ray: GazeRay, rho: float,
+                        params: IntersectionParams, correction: DepthCorrection | None):
+    """Which pixels (2D arrays alike: float32 measured depth, float32 ray planes x, y; ``rho`` ≥ |ray|) may hold a
+    point Eq. 5.1 keeps, or None when no error bound can be given (infinite depth).
+
+    Float32 arithmetic with every threshold widened by a bound on its rounding error, so a point that Eq. 5.1
+    keeps in float64 is never dropped here (the exact test follows on the few that pass).
+    """
     identity = correction is None or correction.is_identity
     with np.errstate(over="ignore", invalid="ignore"):
-        measured = raw if raw.dtype == np.float32 else raw.astype(np.float32)
-        if identity and raw.dtype == np.float32:
-            z, z_error = measured, 0.0  # the float64 depth is exactly the float32 one
+        if identity:
+            z, z_error = measured, 0.0  # the float64 depth is the float32 one (a float64 input: see below)
         else:
-            # |z32 - z64| for every valid depth in the window: Horner's bound, 2n roundings of relative size u
-            # on Σ|c_k| z^k, the coefficients' and the input's rounding to float32 (one more u each, the
-            # input's scaled by the derivative), all bounded with the window's largest depth m ≥ 1.
+            # |z32 - z64| for every valid depth: Horner's bound, 2n roundings of relative size u on Σ|c_k| z^k,
+            # the coefficients' and the input's rounding to float32 (one more u each, the input's scaled by the
+            # derivative), all bounded with the largest depth m ≥ 1.
             largest = float(np.fmax.reduce(measured, axis=None))
             if not np.isfinite(largest):
                 return None
             m = max(largest, 1.0)
-            coefficients = (1.0, 0.0) if identity else correction.coefficients
+            coefficients = correction.coefficients
             n = len(coefficients) - 1
             z_error = 4 * (n + 1) * _U32 * sum((n - k + 1) * abs(c) * m ** (n - k)
                                                 for k, c in enumerate(coefficients))
-            if identity:
-                z = measured
-            else:
-                z = np.full(measured.shape, np.float32(coefficients[0]))
-                for c in coefficients[1:]:
-                    z *= measured
-                    z += np.float32(c)
-        planes = _ray_planes(intrinsics)
-        x = planes.x[y0:y1, x0:x1]
-        y = planes.y[y0:y1, x0:x1]
+            z = np.full(measured.shape, np.float32(coefficients[0]))
+            for c in coefficients[1:]:
+                z *= measured
+                z += np.float32(c)
         o, d = ray.origin_m, ray.direction
         # In the ray's frame (d, e1, e2): P − o = s·d + u1·e1 + u2·e2 for P = z·r, with s = z (r·d) − o·d and
         # u_k = z (r·e_k) − o·e_k, so Eq. 5.1's distance is |(u1, u2)|. For a point Eq. 5.1 keeps,
         # |P| ≤ |o| + max range + radius =: L; each of s, u_k is off by ≤ ρ·Δz (ρ = max |r|) from the depth
-        # error and ≤ 12u·L from rounding the rays, the frame and three float32 operations: margins with
-        # 16u·L·ρ, |(u1, u2)| off by √2 times that plus its own rounding.
+        # error and ≤ 12u·L from rounding the rays, the frame, the depth (float64 input) and three float32
+        # operations: margins with 16u·L·ρ, |(u1, u2)| off by √2 times that plus its own rounding.
         e1, e2 = _perpendicular_axes(d)
         r_bound = max(params.radius_m, params.max_radius_m)
-        rho = planes.max_norm
         length = float(np.sqrt(o @ o)) + params.max_range_m + r_bound
         ds = rho * z_error + 16 * _U32 * length * rho
         d_distance = 2 * ds + 4 * _U32 * (length * rho + r_bound)
-        along = cv2.addWeighted(x, float(d[0]), y, float(d[1]), float(d[2]))  # r·d, from the strided planes
+        along = cv2.addWeighted(x, float(d[0]), y, float(d[1]), float(d[2]))  # r·d (strided planes: cv2)
         along *= z  # s + o·d
         u1 = cv2.addWeighted(x, e1[0], y, e1[1], e1[2])
         u1 *= z
@@ -385,7 +389,7 @@ def _window_candidates(depth: np.ndarray, window: tuple, ray: GazeRay, intrinsic
         near = distance <= limit
         near &= along >= np.float32(params.min_range_m - ds + od)
         near &= along <= np.float32(params.max_range_m + ds + od)
-    return np.flatnonzero(near), raw
+    return near
 
 
 def _box_in_a_disc(x0: int, y0: int, x1: int, y1: int, band: _Band) -> bool:
@@ -395,6 +399,13 @@ def _box_in_a_disc(x0: int, y0: int, x1: int, y1: int, band: _Band) -> bool:
     a row's half-width shrinks only once x² + y² exceeds radius²); ``radius − 1`` leaves a pixel of slack.
     A disc holds a box when it holds the box's corner farthest from its centre.
     """
+    def holds(cx, cy, inner):
+        far_x, far_y = max(abs(x0 - cx), abs(x1 - cx)), max(abs(y0 - cy), abs(y1 - cy))
+        return far_x * far_x + far_y * far_y <= inner * inner
+
+    largest = int(np.argmax(band.radii))  # usually the nearest disc, holding all the others' pixels
+    if holds(int(band.centres[largest, 0]), int(band.centres[largest, 1]), int(band.radii[largest]) - 1):
+        return True
     cx, cy, inner = band.centres[:, 0], band.centres[:, 1], band.radii - 1
     far_x = np.maximum(np.abs(x0 - cx), np.abs(x1 - cx))
     far_y = np.maximum(np.abs(y0 - cy), np.abs(y1 - cy))
@@ -440,7 +451,7 @@ def _select_in_box(depth, band: _Band, ray: GazeRay, intrinsics: CameraIntrinsic
         return None
     flat, raw = candidates
     wx0, wy0, wx1, _ = window
-    z = np.take(raw.reshape(-1), flat).astype(np.float64)
+    z = raw.reshape(-1).take(flat).astype(np.float64)
     valid = np.isfinite(z) & (z > 0)
     if not valid.all():
         flat, z = flat[valid], z[valid]
@@ -459,17 +470,53 @@ def _select_in_box(depth, band: _Band, ray: GazeRay, intrinsics: CameraIntrinsic
         if not _in_discs(px[kept] + (wx0 - bx0), py[kept] + (wy0 - by0), s[kept], band, params):
             return None
         return points, s, distance, radius, keep
-    # Nothing selected: is there valid depth in the band at all (the reasons differ)? A disc's centre is in it.
-    cx, cy = band.centres[:, 0] + (bx0 - wx0), band.centres[:, 1] + (by0 - wy0)
-    in_window = (cx >= 0) & (cx < raw.shape[1]) & (cy >= 0) & (cy < raw.shape[0])
-    if not np.any(in_window):
+    # Nothing selected: is there valid depth in the band at all (the reasons differ)? The square inscribed in a
+    # disc (corners within radius − 1 of its centre) is in the band; larger discs first.
+    crossed = False  # the band has a pixel in the image
+    for i in np.argsort(-band.radii):
+        cx, cy = int(band.centres[i, 0]) + bx0 - wx0, int(band.centres[i, 1]) + by0 - wy0
+        half = int((band.radii[i] - 1) / math.sqrt(2))
+        square = raw[max(cy - half, 0):max(cy + half + 1, 0), max(cx - half, 0):max(cx + half + 1, 0)]
+        if square.size == 0:
+            continue
+        crossed = True
+        if np.any(np.isfinite(square) & (square > 0)):
+            return points, s, distance, radius, keep
+    if not crossed:
         return None
-    at_centres = raw[cy[in_window], cx[in_window]]
-    if np.any(np.isfinite(at_centres) & (at_centres > 0)):
+    # The few valid pixels elsewhere in the window: one in a disc, or all clear of the band?
+    valid = np.flatnonzero(np.isfinite(raw) & (raw > 0))
+    if len(valid) > 4096:
+        return None
+    vy, vx = np.divmod(valid, raw.shape[1])
+    vx, vy = vx + (wx0 - bx0), vy + (wy0 - by0)
+    dx, dy = vx[:, None] - band.centres[:, 0], vy[:, None] - band.centres[:, 1]
+    if np.any(dx * dx + dy * dy <= (band.radii - 1) ** 2):
         return points, s, distance, radius, keep
-    if not np.any(np.isfinite(raw) & (raw > 0)):
+    if _clear_of_band(vx, vy, band):
         return NoIntersection("no valid depth near the gaze ray")
     return None
+
+
+def _clear_of_band(px: np.ndarray, py: np.ndarray, band: _Band) -> bool:
+    """Whether no pixel (``band.box`` coordinates) can be in the drawn band.
+
+    A disc of radius R covers nothing beyond R from its centre; a joining line of thickness 2r + 1 nothing
+    beyond r + 1 from its segment (round caps of radius r + 1, sides r + ½ away): clear by two more pixels.
+    """
+    cx, cy, radii = band.centres[:, 0].astype(np.float64), band.centres[:, 1].astype(np.float64), band.radii
+    dx, dy = px[:, None] - cx, py[:, None] - cy
+    if np.any(dx * dx + dy * dy <= (radii + 2.0) ** 2):
+        return False
+    if len(cx) < 2:
+        return True
+    ax, ay = cx[:-1], cy[:-1]
+    ux, uy = cx[1:] - ax, cy[1:] - ay
+    length2 = np.maximum(ux * ux + uy * uy, 1e-12)
+    t = np.clip(((px[:, None] - ax) * ux + (py[:, None] - ay) * uy) / length2, 0.0, 1.0)
+    ex, ey = px[:, None] - ax - t * ux, py[:, None] - ay - t * uy
+    r = np.minimum(radii[:-1], radii[1:]) + 3.0
+    return not np.any(ex * ex + ey * ey <= r * r)
 
 
 def _fit_plane_in_depth(points: np.ndarray):
@@ -501,9 +548,9 @@ def _curvature_rms(centred: np.ndarray, eigenvectors, normal) -> float:
     # Rows u, v, 1, u², uv, v², h: one Gram matrix holds the normal equations of h ≈ c·(u, v, 1, u², uv, v²)
     # and the moments of the fitted quadratic part q = c[3:]·(u², uv, v²), its mean and mean square.
     rows = np.empty((7, len(centred)))
-    np.matmul(np.stack([eigenvectors[:, 2], eigenvectors[:, 1]]), centred.T, out=rows[:2])
+    np.matmul(eigenvectors.T[2:0:-1], centred.T, out=rows[:2])  # the two in-plane axes
     np.matmul(normal, centred.T, out=rows[6])
-    scale = max(float(np.abs(rows[:2]).max()), 1e-6)  # condition the 6x6 normal equations
+    scale = max(-float(rows[:2].min()), float(rows[:2].max()), 1e-6)  # condition the 6x6 normal equations
     rows[:2] /= scale
     u, v = rows[0], rows[1]
     rows[2] = 1.0

@@ -6,6 +6,14 @@ into the depth image (aligned to colour: the colour camera's distorted pixel gri
 of pixels around the projected segment; the result is the same point set (a test checks it against
 the full-cloud computation, which is kept here as the reference and benchmark baseline).
 
+The band is discs at samples along the ray joined by thick lines, as cv2 draws them. Drawing it costs
+more than the rest, so the band's points are found without it: a float32 test over the band's bounding
+box whose thresholds are widened by bounds on its own rounding (it passes every point the float64
+Eq. 5.1 keeps, and a few more), then Eq. 5.1 itself in float64 on those, in the band's row-major order;
+a selected pixel must lie in one of the discs (else the band is drawn after all, as when a selection is
+empty and the box cannot tell whether the band has valid depth). Same points, same order, same
+arithmetic: the results are the drawn band's to the bit (tests compare the two).
+
 After selection:
 
 1. *first surface* — the inliers are sorted by their distance along the ray and split at gaps larger
@@ -314,6 +322,9 @@ def _window_candidates(depth: np.ndarray, window: tuple, ray: GazeRay, intrinsic
                        params: IntersectionParams, correction: DepthCorrection | None):
     """Pixels of ``window`` that may satisfy Eq. 5.1: a superset of those that do, row-major.
 
+    Every pixel of the window goes through :func:`_maybe_near_the_ray`: a few float32 passes over it cost less
+    than narrowing it down first (at these sizes each numpy call's overhead is most of its cost).
+
     Returns
     -------
     (flat, raw) or None
@@ -322,10 +333,11 @@ def _window_candidates(depth: np.ndarray, window: tuple, ray: GazeRay, intrinsic
     """
     x0, y0, x1, y1 = window
     raw = np.ascontiguousarray(depth[y0:y1, x0:x1])
+    with np.errstate(over="ignore"):  # float64 depth beyond float32's range: infinite, no bound, drawn band
+        measured = raw if raw.dtype == np.float32 else raw.astype(np.float32)
     planes = _ray_planes(intrinsics)
-    maybe = _maybe_near_the_ray(raw if raw.dtype == np.float32 else raw.astype(np.float32),
-                                planes.x[y0:y1, x0:x1], planes.y[y0:y1, x0:x1], ray, planes.max_norm, params,
-                                correction)
+    maybe = _maybe_near_the_ray(measured, planes.x[y0:y1, x0:x1], planes.y[y0:y1, x0:x1], ray, planes.max_norm,
+                                params, correction)
     return None if maybe is None else (np.flatnonzero(maybe), raw)
 
 

@@ -2,16 +2,17 @@
 
 1. Synthetic plane filling the frame at 640×480, 848×480 and 1280×720: ours against the thesis's computation,
    Eq. 5.1 over every point of the cloud (``intersect_gaze_with_full_cloud``), which must select the same points.
-2. The pipeline's own calls on a 1280×720 recording (pick-and-place; simulated first when no ``--recording`` is
-   given): every call ``Pipeline`` makes over the first ``--frames`` world frames, timed where the pipeline makes
-   it (right after localisation, as in a replay), in both goal modes (closest marker: ``require_plane=False``, the
-   default; gaze intersection: ``True``). Baseline on the same call: the straightforward selection, drawing the
-   band around the ray's image with cv2 (64 discs joined by thick lines) and running Eq. 5.1 on its pixels — what
-   this module did before — and, on every 10th call, the full cloud. Ours must give the drawn band's result to the
-   bit and the full cloud's points; the differences are counted (0 expected). Ours and the baseline alternate
-   which runs first, so neither always finds the caches warm.
+2. The pipeline's own calls on a 1280×720 recording (pick-and-place; without ``--recording`` its first 150 frames
+   are simulated first): every call ``Pipeline`` makes over the first ``--frames`` world frames, timed where the
+   pipeline makes it (right after localisation, as in a replay), in both goal modes (closest marker:
+   ``require_plane=False``, the default; gaze intersection: ``True``). Baseline on the same call: the
+   straightforward selection, drawing the band around the ray's image with cv2 (64 discs joined by thick lines)
+   and running Eq. 5.1 on its pixels — how this module selected before — then the same fit; and, on every 10th
+   call, the full cloud. Ours must give the drawn band's result to the bit and the full cloud's points; the
+   differences are counted (0 expected). Ours and the baseline alternate which runs first, so neither always
+   finds the caches warm.
 
-Run: ``python -m benchmarks.bench_gaze_intersection [--recording DIR] [--frames 300] [--runs 30]``.
+Run: ``python -m benchmarks.bench_gaze_intersection [--recording DIR] [--frames N] [--runs 30]``.
 """
 
 from __future__ import annotations
@@ -160,7 +161,7 @@ def recording_calls(recording: Path, frames: int) -> dict:
     for mode in ("closest_marker", "gaze_intersection"):
         print(f" {mode} mode:")
         ours = Timing.from_seconds("ours", timer.seconds[mode, "ours"])
-        results[mode] = compare(ours, Timing.from_seconds("drawn band (before)", timer.seconds[mode, "drawn band"]))
+        results[mode] = compare(ours, Timing.from_seconds("drawing the band (cv2)", timer.seconds[mode, "drawn band"]))
         results[mode]["full_cloud"] = compare(
             ours, Timing.from_seconds(f"full cloud (every {FULL_CLOUD_EVERY}th call)",
                                       timer.seconds[mode, "full cloud"]))
@@ -183,15 +184,15 @@ def main(runs: int = 30, *, recording=None, frames: int | None = None) -> dict:
     if recording is None and frames is None and len(sys.argv) > 1:
         parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
         parser.add_argument("--recording", type=Path)
-        parser.add_argument("--frames", type=int, default=300)
+        parser.add_argument("--frames", type=int, help="world frames (300 of a recording, 150 simulated)")
         parser.add_argument("--runs", type=int, default=runs)
         args = parser.parse_args()
         runs, recording, frames = args.runs, args.recording, args.frames
-    frames = 300 if frames is None else frames
     results = {"synthetic": synthetic(runs)}
     if recording is not None:
-        results["recording"] = recording_calls(Path(recording), frames)
+        results["recording"] = recording_calls(Path(recording), 300 if frames is None else frames)
     else:
+        frames = 150 if frames is None else frames
         with tempfile.TemporaryDirectory() as tmp:
             simulated = _simulated(Path(tmp), duration_s=frames / 30.0 + 1.0)
             results["recording"] = recording_calls(simulated, frames)

@@ -252,6 +252,48 @@ def test_a_wrong_expectation_is_not_confirmed():
     np.testing.assert_allclose(detections.corners_px[0], placements[0][1], atol=0.3)
 
 
+def test_a_covered_marker_is_searched_for_less_and_less_often_and_found_again_at_once():
+    """An expected marker hidden under an object: the detector looks for it after 1, 2, 4, 8, 8 … frames, not in
+    every frame; tracking still checks its predicted place in every frame, so it is back as soon as it shows."""
+    size = (960, 540)
+    visible = [(0, square((200, 200), 40)), (1, square((700, 400), 40)), (2, square((450, 120), 40))]
+    covered = (3, square((450, 420), 40))
+    params = TrackingParams(discovery_grid=(0, 0), lost_retry_max_frames=8)
+    tracker = TrackingMarkerDetector(intrinsics_for(size), params=params)
+    searched = []
+    detect = tracker._detect
+    tracker._detect = lambda image, boxes: searched.append(len(boxes)) or detect(image, boxes)
+    ids = np.array([i for i, _ in visible + [covered]])
+    expected = np.array([c for _, c in visible + [covered]])
+    hidden = render(size, visible)
+    frames_searched = []
+    for frame in range(1, 41):
+        before = len(searched)
+        detections = tracker.detect(hidden, ids, expected)
+        assert sorted(detections.ids.tolist()) == [0, 1, 2] and not detections.full_frame
+        if len(searched) > before:
+            frames_searched.append(frame)
+    assert frames_searched == [1, 2, 4, 8, 16, 24, 32, 40]
+    shown = tracker.detect(render(size, visible + [covered]), ids, expected)
+    assert sorted(shown.ids.tolist()) == [0, 1, 2, 3]
+    assert len(searched) == len(frames_searched)  # found by tracking, not by the detector
+
+
+def test_without_backoff_a_covered_marker_is_searched_for_in_every_frame():
+    size = (960, 540)
+    visible = [(0, square((200, 200), 40)), (1, square((700, 400), 40))]
+    covered = (3, square((450, 420), 40))
+    tracker = TrackingMarkerDetector(intrinsics_for(size),
+                                     params=TrackingParams(discovery_grid=(0, 0), lost_retry_max_frames=1))
+    searched = []
+    detect = tracker._detect
+    tracker._detect = lambda image, boxes: searched.append(len(boxes)) or detect(image, boxes)
+    image = render(size, visible)
+    for _ in range(6):
+        tracker.detect(image, np.array([0, 1, 3]), np.array([c for _, c in visible + [covered]]))
+    assert searched == [1] * 6
+
+
 def test_verify_markers_checks_identity_and_orientation():
     placements = [(4, square((100, 100), 50))]
     image = render((200, 200), placements, bgr=False)
@@ -309,7 +351,7 @@ def test_detector_parameters_and_dictionaries_by_name():
 @pytest.mark.parametrize("kwargs", [
     {"padding_px": -1}, {"track_search_px": 0}, {"memory_frames": -1},
     {"discovery_grid": (2, 0)}, {"discovery_grid": (1.5, 2)}, {"min_found_fraction": 2},
-    {"discovery_every": 0}, {"discovery_scale": 0.1},
+    {"discovery_every": 0}, {"discovery_scale": 0.1}, {"lost_retry_max_frames": 0}, {"lost_retry_max_frames": 2.5},
 ])
 def test_tracking_params_are_checked(kwargs):
     with pytest.raises(ValueError):

@@ -628,6 +628,11 @@ class TrackingParams:
         frame is covered every ``rows * cols * discovery_every`` frames (1.5 s at 30 FPS by default).
     memory_frames : int
         A marker not found is still looked for where it was last seen during this many frames.
+    lost_retry_max_frames : int
+        An expected marker that tracking and the detector both missed is searched for by the detector again after
+        1, 2, 4 … frames, at most this many (1: every frame). A marker covered by an object stays expected from the
+        pose in every frame; searching for it every frame cost a fifth of the tracking path on the pick-and-place
+        recording. Markers coming back into view are found by tracking or by the discovery tiles meanwhile.
     min_found_fraction : float
         If fewer than this fraction of the expected markers are found (or none at all), the whole frame is
         scanned in the same call.
@@ -642,6 +647,7 @@ class TrackingParams:
     discovery_scale: float = 0.5
     discovery_every: int = 3
     memory_frames: int = 15
+    lost_retry_max_frames: int = 8
     min_found_fraction: float = 0.3
     refine_corners: bool = True
 
@@ -660,6 +666,8 @@ class TrackingParams:
             raise ValueError(f"discovery_every must be a positive integer, got {self.discovery_every!r}")
         if not isinstance(self.memory_frames, int) or self.memory_frames < 0:
             raise ValueError(f"memory_frames must be a non-negative integer, got {self.memory_frames!r}")
+        if not isinstance(self.lost_retry_max_frames, int) or self.lost_retry_max_frames < 1:
+            raise ValueError(f"lost_retry_max_frames must be a positive integer, got {self.lost_retry_max_frames!r}")
         if not 0.0 <= self.min_found_fraction <= 1.0:
             raise ValueError(f"min_found_fraction must be in [0, 1], got {self.min_found_fraction}")
 
@@ -672,6 +680,8 @@ class _TrackState:
     centres_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # the corners' means
     tile: int = 0
     calls: int = 0
+    frames: int = 0
+    misses: dict = field(default_factory=dict)  # id → (failed region searches in a row, frame of the next one)
 
 
 class TrackingMarkerDetector:
@@ -742,14 +752,18 @@ class TrackingMarkerDetector:
         ids, corners, expected_count = self._expected(expected_ids, expected_corners_px)
         if len(ids) == 0:
             return self._remember(self._full_frame(image))
+        self._state.frames += 1
         found_ids, found_corners, lost = self._track(image, ids, corners)
         if lost.any():
-            boxes = regions_around(corners[lost], self.intrinsics.size, padding_px=self.params.padding_px,
-                                   padding_fraction=self.params.padding_fraction)
-            more_ids, more_corners = self._detect(image, boxes)
-            new = ~_near_any(more_corners, found_corners)
-            found_ids = np.concatenate([found_ids, more_ids[new]])
-            found_corners = np.concatenate([found_corners, more_corners[new]])
+            search = lost & self._search_due(ids)
+            if search.any():
+                boxes = regions_around(corners[search], self.intrinsics.size, padding_px=self.params.padding_px,
+                                       padding_fraction=self.params.padding_fraction)
+                more_ids, more_corners = self._detect(image, boxes)
+                new = ~_near_any(more_corners, found_corners)
+                found_ids = np.concatenate([found_ids, more_ids[new]])
+                found_corners = np.concatenate([found_corners, more_corners[new]])
+            self._count_misses(ids[search], found_ids)
         if len(found_ids) == 0 or len(found_ids) < self.params.min_found_fraction * expected_count:
             return self._remember(self._full_frame(image))
         found_ids, found_corners = self._add_discoveries(image, found_ids, found_corners)
@@ -779,6 +793,22 @@ class TrackingMarkerDetector:
             return ids, corners, count
         return (np.concatenate([ids, state.ids[remembered]]),
                 np.concatenate([corners, state.corners_px[remembered]]), count)
+
+    def _search_due(self, ids: np.ndarray) -> np.ndarray:
+        """Which expected markers the detector may look for in this frame (not backed off after misses)."""
+        misses, frame = self._state.misses, self._state.frames
+        if not misses:
+            return np.ones(len(ids), bool)
+        return np.array([misses.get(i, (0, 0))[1] <= frame for i in ids.tolist()], dtype=bool)
+
+    def _count_misses(self, searched_ids: np.ndarray, found_ids: np.ndarray) -> None:
+        misses, frame, limit = self._state.misses, self._state.frames, self.params.lost_retry_max_frames
+        found = set(found_ids.tolist())
+        for i in found & misses.keys():
+            del misses[i]
+        for i in set(searched_ids.tolist()) - found:
+            count = misses.get(i, (0, 0))[0] + 1
+            misses[i] = (count, frame + min(1 << (count - 1), limit))
 
     def _track(self, image, ids, corners):
         sides = _sides(corners)

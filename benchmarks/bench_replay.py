@@ -42,7 +42,7 @@ _PROFILE_STAGES = (
     ("eye events: gaze samples", "eye_events.py", "add_gaze"),
     ("eye openness from eye video (shade)", "eye_openness.py", "update"),
     ("depth frame decode (PNG + metres)", "depth.py", "depth_m"),
-    ("video decode (world + eye)", "video.py", "frames"),
+    ("video decode to gray, world + eye (PyAV)", "video.py", "gray_frames"),
 )
 
 

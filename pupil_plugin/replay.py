@@ -228,9 +228,7 @@ class ReplayInputs:
     def events(self) -> Iterator[tuple[float, int, object]]:
         """``(t_pupil_s, kind, item)`` in time order: ``WORLD`` → WorldFrame, ``OPENNESS`` → OpennessSample,
         ``GAZE`` → gaze datum (dict)."""
-        def ahead(make_iterator, size):
-            return _prefetched(make_iterator, size) if self.prefetch else make_iterator()
-
+        ahead = self._ahead
         streams = []
         if self.world is not None:
             streams.append(ahead(self._world_events, _PREFETCH_FRAMES))
@@ -250,33 +248,38 @@ class ReplayInputs:
         world, depth, timer = self.world, self.depth, self.timer
         intrinsics = None
         depth_ok = depth is not None
+        depth_frames = None
         tick = time.perf_counter()
         frames_without_depth = 0
         frames_without_time = 0
-        # Gray is all the pipeline looks at (marker detection), and the decoder's luma is a third of a BGR decode.
-        for _, t, gray in world.gray_frames():
-            tick = timer.add("world video decode", tick)
-            if not np.isfinite(t):  # a damaged timestamps file: such a frame cannot be placed in time
-                frames_without_time += 1
-                continue
-            if intrinsics is None:
-                intrinsics = self._intrinsics(gray.shape[1], gray.shape[0])
+        try:
+            # Gray is all the pipeline looks at (marker detection), and the decoder's luma is a third of a BGR
+            # decode.
+            for index, t, gray in world.gray_frames():
+                tick = timer.add("world video decode", tick)
+                if not np.isfinite(t):  # a damaged timestamps file: such a frame cannot be placed in time
+                    frames_without_time += 1
+                    continue
                 if intrinsics is None:
-                    return
-                if depth_ok and depth.frame_size != (gray.shape[1], gray.shape[0]):
-                    self.note(f"{depth.path.name}: frames of {depth.frame_size[0]}x{depth.frame_size[1]} are not "
-                              f"aligned to the {gray.shape[1]}x{gray.shape[0]} world video (aligning needs the "
-                              f"depth-to-colour extrinsics, which a recording does not hold): depth not used")
-                    depth_ok = False
-                tick = time.perf_counter()
-            depth_m = None
-            if depth_ok:
-                depth_m = self._depth_for(t)
-                tick = timer.add("depth decode", tick)
-                if depth_m is None:
+                    intrinsics = self._intrinsics(gray.shape[1], gray.shape[0])
+                    if intrinsics is None:
+                        return
+                    if depth_ok and depth.frame_size != (gray.shape[1], gray.shape[0]):
+                        self.note(f"{depth.path.name}: frames of {depth.frame_size[0]}x{depth.frame_size[1]} are "
+                                  f"not aligned to the {gray.shape[1]}x{gray.shape[0]} world video (aligning needs "
+                                  f"the depth-to-colour extrinsics, which a recording does not hold): depth not used")
+                        depth_ok = False
+                    if depth_ok:
+                        depth_frames = self._ahead(lambda start=index: self._depth_frames(start), _PREFETCH_FRAMES)
+                    tick = time.perf_counter()
+                depth_m = next(depth_frames, None) if depth_ok else None
+                if depth_ok and depth_m is None:
                     frames_without_depth += 1
-            yield t, WORLD, WorldFrame(t, gray, depth_m, intrinsics)
-            tick = time.perf_counter()
+                yield t, WORLD, WorldFrame(t, gray, depth_m, intrinsics)
+                tick = time.perf_counter()
+        finally:
+            if depth_frames is not None:
+                depth_frames.close()
         if frames_without_time:
             self.note(f"world_timestamps.npy: {frames_without_time} world frames have no finite timestamp and were "
                       f"skipped")
@@ -284,6 +287,20 @@ class ReplayInputs:
             self.note(f"{depth.path.name}: {frames_without_depth} world frames had no depth frame within "
                       f"{self.max_depth_offset_s * 1e3:.0f} ms (or it could not be decoded): no pose from depth "
                       f"and no gaze point in those frames")
+
+    def _depth_frames(self, start: int):
+        """The depth frame (or None) of every world frame with a finite timestamp from ``start`` on, in order: on a
+        thread of its own, the depth PNGs decode while the world video does (both release the GIL)."""
+        timer = self.timer
+        for t in self.world.timestamps[start:]:
+            if np.isfinite(t):
+                tick = time.perf_counter()
+                depth_m = self._depth_for(float(t))
+                timer.add("depth decode", tick)
+                yield depth_m
+
+    def _ahead(self, make_iterator, size):
+        return _prefetched(make_iterator, size) if self.prefetch else make_iterator()
 
     def _intrinsics(self, width: int, height: int):
         try:

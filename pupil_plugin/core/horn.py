@@ -63,20 +63,19 @@ def horn_n_matrix(S) -> np.ndarray:
     """Horn's symmetric 4×4 matrix from the cross-covariance ``S = Σ wᵢ b'_i a'_iᵀ`` (b = source, a = target).
 
     ``qᵀ N q`` equals ``Σ wᵢ a'_i · (q b'_i q*)`` for a unit quaternion ``q = (w, x, y, z)``, so its maximiser
-    is the best rotation. ``S``: (3, 3) array, or nested lists of floats.
+    is the best rotation.
     """
-    if not isinstance(S, list):
-        S = np.asarray(S, dtype=np.float64).tolist()
+    return _n_matrix(*np.asarray(S, dtype=np.float64).ravel().tolist())
+
+
+def _n_matrix(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz) -> np.ndarray:
     # Python floats: on a 3×3 input, numpy calls would cost more than the arithmetic.
-    (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = S
-    return np.array(
-        [
-            [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
-            [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
-            [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
-            [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
-        ]
-    )
+    return np.array([
+        sxx + syy + szz, syz - szy, szx - sxz, sxy - syx,
+        syz - szy, sxx - syy - szz, sxy + syx, szx + sxz,
+        szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy,
+        sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz,
+    ]).reshape(4, 4)
 
 
 def horn_absolute_orientation(points_a, points_b, *, weights=None) -> RigidFit | NoRigidFit:
@@ -116,14 +115,15 @@ def horn_absolute_orientation(points_a, points_b, *, weights=None) -> RigidFit |
     fit = horn_fit(np.concatenate((a - offset_a, np.ones((len(a), 1)), b - offset_b), axis=1), np.sqrt(w))
     if not fit:
         return fit
-    T, q = fit
+    T, _, q = fit
+    T = T.copy()
     T[:3, 3] += offset_a - T[:3, :3] @ offset_b
     residuals = np.linalg.norm(a - (b @ T[:3, :3].T + T[:3, 3]), axis=1)
     rms = float(np.sqrt(w @ residuals**2 / w.sum()))
-    return RigidFit(T_a_b=T, quat_wxyz=q, residuals_m=residuals, rms_m=rms)
+    return RigidFit(T_a_b=T, quat_wxyz=np.array(q), residuals_m=residuals, rms_m=rms)
 
 
-def horn_fit(points: np.ndarray, root_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray] | NoRigidFit:
+def horn_fit(points: np.ndarray, root_weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple] | NoRigidFit:
     """The solve of :func:`horn_absolute_orientation`, for callers that build and check their input themselves.
 
     Parameters
@@ -137,8 +137,8 @@ def horn_fit(points: np.ndarray, root_weights: np.ndarray) -> tuple[np.ndarray, 
 
     Returns
     -------
-    (T_a_b, quat_wxyz) : (4, 4) float64, (4,) float64
-        The transform and its rotation as a canonical unit quaternion (w ≥ 0).
+    (T_a_b, T_b_a, quat_wxyz) : (4, 4) float64, (4, 4) float64, tuple of 4 floats
+        The transform, its inverse, and its rotation as a canonical unit quaternion (w ≥ 0).
     NoRigidFit
         For fewer than 3 weighted points, non-finite values, or points on a line.
     """
@@ -146,22 +146,21 @@ def horn_fit(points: np.ndarray, root_weights: np.ndarray) -> tuple[np.ndarray, 
     if weighted < 3:
         return NoRigidFit(f"{weighted} weighted points, need 3")
     scaled = points * root_weights[:, None]
-    # One product: Σ w zᵢ zⱼ for z = (a, 1, b), the weight sum, the first moments and both second moments.
-    moments = (scaled.T @ scaled).tolist()
-    first = moments[3]  # Σ w (a, 1, b)
-    if not math.isfinite(sum(first)):  # a non-finite point makes these so, whatever its weight
+    # One product: Σ w zᵢ zⱼ for z = (a, 1, b) — the weight sum, the first moments and both second moments.
+    (aa, ab, ac, a1, au, av, aw), (_, bb, bc, b1, bu, bv, bw), (_, _, cc, c1, cu, cv, cw), \
+        (_, _, _, total, u1, v1, w1), (_, _, _, _, uu, uv, uw), (_, _, _, _, _, vv, vw), \
+        (_, _, _, _, _, _, ww) = (scaled.T @ scaled).tolist()
+    if not math.isfinite(a1 + b1 + c1 + total + u1 + v1 + w1):  # a non-finite point makes these so, whatever its weight
         return NoRigidFit("non-finite points or weights")
-    total = first[3]
-    centroid_a = [first[i] / total for i in range(3)]
-    centroid_b = [first[4 + i] / total for i in range(3)]
-    # Centred: Σ w p'ᵢ q'ⱼ = Σ w pᵢ qⱼ − (Σ w pᵢ) q̄ⱼ.
-    scatter_a = [[moments[i][j] - first[i] * centroid_a[j] for j in range(3)] for i in range(3)]
-    scatter_b = [[moments[4 + i][4 + j] - first[4 + i] * centroid_b[j] for j in range(3)] for i in range(3)]
-    for name, scatter in (("points_a", scatter_a), ("points_b", scatter_b)):
-        if _collinear(scatter):
-            return NoRigidFit(f"{name} are collinear or coincident: the rotation about their line is undetermined")
+    # Centroids, and the centred moments Σ w p'ᵢ q'ⱼ = Σ w pᵢ qⱼ − (Σ w pᵢ) q̄ⱼ; (a, b, c) frame a, (u, v, w) frame b.
+    ax, ay, az, bx, by, bz = a1 / total, b1 / total, c1 / total, u1 / total, v1 / total, w1 / total
+    if _collinear(aa - a1 * ax, ab - a1 * ay, ac - a1 * az, bb - b1 * ay, bc - b1 * az, cc - c1 * az):
+        return NoRigidFit("points_a are collinear or coincident: the rotation about their line is undetermined")
+    if _collinear(uu - u1 * bx, uv - u1 * by, uw - u1 * bz, vv - v1 * by, vw - v1 * bz, ww - w1 * bz):
+        return NoRigidFit("points_b are collinear or coincident: the rotation about their line is undetermined")
     # S = Σ w b' a'ᵀ
-    N = horn_n_matrix([[moments[4 + i][j] - first[4 + i] * centroid_a[j] for j in range(3)] for i in range(3)])
+    N = _n_matrix(au - u1 * ax, bu - u1 * ay, cu - u1 * az, av - v1 * ax, bv - v1 * ay, cv - v1 * az,
+                  aw - w1 * ax, bw - w1 * ay, cw - w1 * az)
     # OpenCV's Jacobi solver: the same eigenvector as LAPACK to rounding, at a fraction of numpy.linalg's call cost.
     ok, _, eigenvectors = cv2.eigen(N)
     qw, qx, qy, qz = eigenvectors[0].tolist() if ok else np.linalg.eigh(N)[1][:, -1].tolist()
@@ -173,28 +172,30 @@ def horn_fit(points: np.ndarray, root_weights: np.ndarray) -> tuple[np.ndarray, 
     r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)
     r10, r11, r12 = 2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)
     r20, r21, r22 = 2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)
-    (ax, ay, az), (bx, by, bz) = centroid_a, centroid_b
-    T = np.array([
-        r00, r01, r02, ax - (r00 * bx + r01 * by + r02 * bz),
-        r10, r11, r12, ay - (r10 * bx + r11 * by + r12 * bz),
-        r20, r21, r22, az - (r20 * bx + r21 * by + r22 * bz),
+    tx, ty, tz = ax - (r00 * bx + r01 * by + r02 * bz), ay - (r10 * bx + r11 * by + r12 * bz), \
+        az - (r20 * bx + r21 * by + r22 * bz)
+    both = np.array([
+        r00, r01, r02, tx, r10, r11, r12, ty, r20, r21, r22, tz, 0.0, 0.0, 0.0, 1.0,
+        r00, r10, r20, -(r00 * tx + r10 * ty + r20 * tz),
+        r01, r11, r21, -(r01 * tx + r11 * ty + r21 * tz),
+        r02, r12, r22, -(r02 * tx + r12 * ty + r22 * tz),
         0.0, 0.0, 0.0, 1.0,
-    ]).reshape(4, 4)
-    return T, np.array([qw, qx, qy, qz])
+    ]).reshape(2, 4, 4)
+    return both[0], both[1], (qw, qx, qy, qz)
 
 
-def _collinear(scatter: list[list[float]]) -> bool:
-    """Whether points with this weighted scatter (3×3) are on a line or a point: the middle eigenvalue at most
-    ``_COLLINEAR_RATIO²`` of the largest (or the largest not positive).
+def _collinear(m00: float, m01: float, m02: float, m11: float, m12: float, m22: float) -> bool:
+    """Whether points with this weighted scatter (symmetric 3×3, upper triangle) are on a line or a point: the
+    middle eigenvalue at most ``_COLLINEAR_RATIO²`` of the largest (or the largest not positive).
 
     The eigenvalues λ₁ ≤ λ₂ ≤ λ₃ of a scatter bound λ₂/λ₃ from below by c₂ / (3 tr²), c₂ = λ₁λ₂ + λ₁λ₃ + λ₂λ₃ the
     sum of its principal 2×2 minors (λ₂λ₃ ≤ c₂, λ₃ ≤ tr): that settles every spread-out point set without an
     eigendecomposition (the margin of 10 covers the rounding of c₂).
     """
-    (m00, m01, m02), (_, m11, m12), (_, _, m22) = scatter
     trace = m00 + m11 + m22
     minors = m00 * m11 - m01 * m01 + m00 * m22 - m02 * m02 + m11 * m22 - m12 * m12
     if trace > 0 and minors > 30 * _COLLINEAR_RATIO**2 * trace * trace:
         return False
-    _, middle, largest = np.linalg.eigvalsh(np.array(scatter)).tolist()
+    scatter = np.array([[m00, m01, m02], [m01, m11, m12], [m02, m12, m22]])
+    _, middle, largest = np.linalg.eigvalsh(scatter).tolist()
     return largest <= 0 or middle <= _COLLINEAR_RATIO**2 * largest

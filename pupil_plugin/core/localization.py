@@ -273,6 +273,12 @@ class NoEstimate:
 class _Pose:
     T_world_camera: np.ndarray
     t_pupil_s: float
+    T_camera_world: np.ndarray | None = None  # the inverse, where the estimator had it
+
+    def camera_world(self) -> np.ndarray:
+        if self.T_camera_world is None:
+            self.T_camera_world = _inverse(self.T_world_camera)
+        return self.T_camera_world
 
 
 class HeadsetLocalizer:
@@ -306,6 +312,7 @@ class HeadsetLocalizer:
         self._raw: list[_Pose] = []  # the last two raw poses, oldest first
         self._smoothed: _Pose | None = None
         self._noise: _Noise | None = None  # the fused refinement's current estimate of image and depth noise
+        self._T_camera_world: np.ndarray | None = None  # the inverse of the last estimate's raw pose, if known
         # What depends only on the map, the camera and the parameters, once: the per-frame work is on a few
         # dozen points, where each numpy call costs more than its arithmetic.
         self._camera = _Pinhole(intrinsics)
@@ -313,6 +320,7 @@ class HeadsetLocalizer:
         corners = marker_map.corners_world_m
         self._corners_world_h = np.concatenate((corners, np.ones((*corners.shape[:2], 1))), axis=2)
         self._normal_offsets = np.einsum("nd,nd->n", marker_map.normals_world, corners.mean(axis=1))  # n · c
+        self._image_max_px = (intrinsics.width - 1.0, intrinsics.height - 1.0)
         self._view_min_z_m = max(params.min_z_m, 1e-9)  # CameraIntrinsics.project gives NaN for z <= 1e-9
         other = marker_map.other_marker_size_m
         self._other_size_m = float("nan") if other is None else float(other)
@@ -454,6 +462,7 @@ class HeadsetLocalizer:
                 solve.rejected += [(i, r) for i, r in zip(marker_ids.tolist(), depth.reasons)
                                    if r and i not in explained]
             return NoEstimate(estimate.reason, t, tuple(rejected + solve.rejected), detections)
+        self._T_camera_world = estimate.T_camera_world
         used = estimate.used
         every = bool(used.all())
         if not every:
@@ -482,46 +491,63 @@ class HeadsetLocalizer:
             return None
         return self._raw[-1].T_world_camera
 
-    def _predicted_pose(self, t: float) -> np.ndarray | None:
-        """The last pose, moved on at the velocity of the last two (constant-velocity head motion)."""
-        last = self._recent_pose(t)
-        if last is None or len(self._raw) < 2:
-            return last
-        previous, latest = self._raw
-        dt_previous = latest.t_pupil_s - previous.t_pupil_s
-        if not 0 < dt_previous <= self.params.max_prediction_age_s:
-            return last
+    def _predicted_pose(self, t: float) -> tuple[np.ndarray, list[float]] | None:
+        """The last pose, moved on at the velocity of the last two (constant-velocity head motion), as
+        ``T_camera_world`` (4, 4) and the camera's position in the world; or None."""
+        if not self._raw or t - self._raw[-1].t_pupil_s > self.params.max_prediction_age_s:
+            return None
+        latest = self._raw[-1]
+        dt_previous = latest.t_pupil_s - self._raw[0].t_pupil_s
+        if len(self._raw) < 2 or not 0 < dt_previous <= self.params.max_prediction_age_s:
+            return latest.camera_world(), latest.T_world_camera[:3, 3].tolist()
         # The camera's motion over the last frame, in its own frame, scaled to this frame's interval.
-        motion = _inverse(previous.T_world_camera) @ latest.T_world_camera
+        motion = self._raw[0].camera_world() @ latest.T_world_camera
         fraction = (t - latest.t_pupil_s) / dt_previous
-        motion[:3, :3] = cv2.Rodrigues(cv2.Rodrigues(motion[:3, :3])[0] * fraction)[0]
-        motion[:3, 3] *= fraction
-        return latest.T_world_camera @ motion
+        x, y, z = (cv2.Rodrigues(motion[:3, :3])[0] * fraction).ravel().tolist()
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = _matrix_from_rotvec(x, y, z)
+        sx, sy, sz = (motion[:3, 3] * fraction).tolist()
+        # predicted = latest · [[dR, s], [0, 1]], so its inverse is [[dRᵀ, −dRᵀ s], [0, 1]] · latest⁻¹.
+        T_camera_world = np.array([
+            a00, a10, a20, -(a00 * sx + a10 * sy + a20 * sz),
+            a01, a11, a21, -(a01 * sx + a11 * sy + a21 * sz),
+            a02, a12, a22, -(a02 * sx + a12 * sy + a22 * sz),
+            0.0, 0.0, 0.0, 1.0,
+        ]).reshape(4, 4) @ latest.camera_world()
+        (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z) = T_camera_world[:3].tolist()
+        return T_camera_world, [-(r00 * x + r10 * y + r20 * z), -(r01 * x + r11 * y + r21 * z),
+                                -(r02 * x + r12 * y + r22 * z)]
 
-
-    def _expected_markers(self, T_world_camera: np.ndarray | None):
-        """Map markers a (predicted) pose puts in view: ids (M,) and distorted corner pixels (M, 4, 2); and the
-        camera-frame normals (N, 3) of every map marker at that pose. All None without a pose."""
-        if T_world_camera is None:
+    def _expected_markers(self, pose: tuple[np.ndarray, list[float]] | None):
+        """Map markers a (predicted) pose, ``(T_camera_world, camera position)``, puts in view: ids (M,) and
+        distorted corner pixels (M, 4, 2); and the camera-frame normals (N, 3) of every map marker at that pose.
+        All None without a pose."""
+        if pose is None:
             return None, None, None
-        R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
-        corners = (self.marker_map.corners_world_m - t) @ R
+        T_camera_world, position = pose
+        corners = self._corners_world_h.reshape(-1, 4) @ T_camera_world[:3].T
+        normals = self.marker_map.normals_world @ T_camera_world[:3, :3].T  # out of the face, camera frame
         # Markers seen from behind, or behind the camera, cannot be detected: do not look for them. Facing the
-        # camera: n · (c − t) < 0 for the normal n (out of the face) and centre c, in any frame.
-        facing = self.marker_map.normals_world @ t > self._normal_offsets
-        keep = facing & (corners[..., 2].min(axis=1) > self._view_min_z_m)
-        normals = self.marker_map.normals_world @ R  # camera frame
-        if not keep.any():
+        # camera: n · (c − t) < 0 for the normal n (out of the face), centre c and camera position t.
+        keep = self.marker_map.normals_world @ np.array(position) > self._normal_offsets
+        if cv2.minMaxLoc(corners[:, 2])[0] <= self._view_min_z_m:  # some corner is not in front
+            keep &= corners[:, 2].reshape(-1, 4).min(axis=1) > self._view_min_z_m
+        if keep.all():
+            ids = self.marker_map.ids.copy()
+        elif keep.any():
+            ids, corners = self.marker_map.ids[keep], corners.reshape(-1, 4, 3)[keep].reshape(-1, 3)
+        else:
             return np.zeros(0, np.int64), np.zeros((0, 4, 2)), normals
-        pixels = self._camera.project(corners[keep].reshape(-1, 3)).reshape(-1, 4, 2)
-        on_image = ((pixels >= 0) & (pixels <= self._camera.image_max_px)).all(axis=(1, 2))
-        if on_image.all():
-            return self.marker_map.ids[keep], pixels, normals
-        keep[keep] = on_image
-        return self.marker_map.ids[keep], pixels[on_image], normals
+        pixels = self._camera.project(corners)  # (4M, 1, 2)
+        # 255 for a corner on the image (NaN is not); markers with all four in.
+        on_image = cv2.inRange(pixels, (0.0, 0.0), self._image_max_px)
+        pixels = pixels.reshape(-1, 4, 2)
+        if cv2.countNonZero(on_image) == len(on_image):
+            return ids, pixels, normals
+        on_image = on_image.reshape(-1, 4).min(axis=1) > 0
+        return ids[on_image], pixels[on_image], normals
 
     def _remember(self, estimate: LocalizationResult) -> None:
-        self._raw = (self._raw + [_Pose(estimate.T_world_camera, estimate.t_pupil_s)])[-2:]
+        self._raw = (self._raw + [_Pose(estimate.T_world_camera, estimate.t_pupil_s, self._T_camera_world)])[-2:]
 
     def _smooth(self, estimate: LocalizationResult) -> LocalizationResult:
         tau = self.params.smoothing_time_constant_s
@@ -561,17 +587,18 @@ class _Pinhole:
         self.fx, self.fy = float(intrinsics.K[0, 0]), float(intrinsics.K[1, 1])
         self.cx, self.cy = float(intrinsics.K[0, 2]), float(intrinsics.K[1, 2])
         self.focal = np.array([self.fx, self.fy])
-        self.focal_columns = np.repeat(self.focal, 7)  # scale of the columns of _PIXEL_MAP: u's, then v's
+        self.focal_column = self.focal[:, None]
+        # _PIXEL_MAP's u rows scaled by fx, v rows by fy
+        self.pixel_map = _PIXEL_MAP * np.array([self.fx, self.fy, 0.0] * 7)[:, None]
         self.centre = np.array([self.cx, self.cy])
         self.image_max_px = np.array(intrinsics.size, dtype=np.float64) - 1
         self._zero = np.zeros(3)
 
     def project(self, points_camera_m: np.ndarray) -> np.ndarray:
-        """Distorted pixels (N, 2) of camera-frame points (N, 3) with z > 1e-9 (as ``CameraIntrinsics.project``)."""
+        """Distorted pixels (N, 1, 2) of camera-frame points (N, 3) with z > 1e-9 (as ``CameraIntrinsics.project``)."""
         if self.distorted:
-            pixels, _ = cv2.projectPoints(points_camera_m.reshape(-1, 1, 3), self._zero, self._zero, self.K, self.D)
-            return pixels.reshape(-1, 2)
-        return points_camera_m[:, :2] / points_camera_m[:, 2:3] * self.focal + self.centre
+            return cv2.projectPoints(points_camera_m, self._zero, self._zero, self.K, self.D)[0]
+        return (points_camera_m[:, :2] / points_camera_m[:, 2:3] * self.focal + self.centre)[:, None]
 
     def undistorted_px(self, points_camera_m: np.ndarray) -> np.ndarray:
         """Ideal-pinhole pixels (..., 2) of camera-frame points (..., 3); non-finite behind z = 0."""
@@ -581,7 +608,7 @@ class _Pinhole:
 class _MarkerDepth:
     """The depth corners of the usable markers (M of them), with the depth σ the estimators weigh them by."""
 
-    __slots__ = ("corners_camera_m", "valid", "reasons", "sigma_m")
+    __slots__ = ("corners_camera_m", "valid", "reasons", "sigma_m", "inverse_sigma")
 
     def __init__(self, corners_camera_m: np.ndarray, valid: np.ndarray, reasons: tuple[str, ...],
                  sigma_m: np.ndarray):
@@ -589,6 +616,7 @@ class _MarkerDepth:
         self.valid = valid  # (M,) bool
         self.reasons = reasons
         self.sigma_m = sigma_m  # (M, 4) corner depth σ, NaN taken as 1 m, at least the floor
+        self.inverse_sigma = 1.0 / sigma_m
 
     @classmethod
     def of(cls, corners: MarkerCorners3D, rows: np.ndarray | None, floor_m: float) -> "_MarkerDepth":
@@ -612,11 +640,14 @@ _FLOAT_MAX = float(np.finfo(np.float64).max)
 class _Estimate:
     """A pose that passed (or, from Horn for the fused refinement, skipped) the gates; truthy."""
 
-    __slots__ = ("T_world_camera", "method", "used", "residual_rms_m", "reprojection_rms_px")
+    __slots__ = ("T_world_camera", "method", "used", "residual_rms_m", "reprojection_rms_px", "T_camera_world",
+                 "every")
 
     def __init__(self, T_world_camera: np.ndarray, method: str, used: np.ndarray, residual_rms_m: float,
-                 reprojection_rms_px: float):
+                 reprojection_rms_px: float, T_camera_world: np.ndarray | None = None, every: bool = False):
         self.T_world_camera = T_world_camera
+        self.T_camera_world = T_camera_world  # its inverse, where the estimator has it
+        self.every = every  # whether ``used`` is known to be all true
         self.method = method
         self.used = used  # (M,) bool over the usable markers
         self.residual_rms_m = residual_rms_m
@@ -672,20 +703,19 @@ class _Solve:
         """Horn over the corners of the ``count`` markers with depth; ``gated=False`` skips the final
         reprojection gate (a start for the fused refinement, which is gated itself)."""
         p = self.params
-        sigma = self.depth.sigma_m
-        sigma2 = sigma * sigma
         # (M, 4, 7): homogeneous world corner, camera corner; each weighted by 1/σ² (horn_fit takes √weight).
         points = np.concatenate((self.world_h, self.depth.corners_camera_m), axis=2)
-        root_weights = 1.0 / sigma
+        root_weights = self.depth.inverse_sigma
         active = with_depth  # never written: the rounds below replace it
         every = count == len(active)
         result = self._fit(points, root_weights, None if every else active)
         if not result:
             return _Failure(f"Horn: {result.reason}")
-        T_world_camera, predicted, marker_rms = result
+        T_world_camera, T_camera_world, predicted, marker_rms = result
         while count > 2:
             worst = int(marker_rms.argmax() if every else np.argmax(np.where(active, marker_rms, -np.inf)))
-            own_gate = 3.0 * math.sqrt(float(sigma2[worst].sum()) / 4)
+            s0, s1, s2, s3 = self.depth.sigma_m[worst].tolist()
+            own_gate = 3.0 * math.sqrt((s0 * s0 + s1 * s1 + s2 * s2 + s3 * s3) / 4)
             gate = max(p.marker_gate_m, own_gate)
             # Leaving one of M markers out grows its residual by about 1 / (1 - 1/M) (its leverage), at most 2×
             # for the few markers that still allow the test: below that, nobody is an outlier.
@@ -696,13 +726,13 @@ class _Solve:
             loo = self._fit(points, root_weights, without)
             if not loo:
                 break
-            loo_rms = loo[2]
+            loo_rms = loo[3]
             typical = _median(loo_rms[without].tolist())
             if loo_rms[worst] > max(gate, p.marker_gate_factor * typical):
                 self.reject(worst, f"outlier: corners {loo_rms[worst] * 1000:.0f} mm RMS off the other markers' pose")
                 # The fit without it is the next round's fit.
                 active, count, every = without, count - 1, False
-                T_world_camera, predicted, marker_rms = loo
+                T_world_camera, T_camera_world, predicted, marker_rms = loo
                 continue
             break
         if count == 2 and marker_rms[active].max() > p.marker_gate_m:
@@ -714,25 +744,25 @@ class _Solve:
         if rms > p.max_residual_rms_m:
             return _Failure(f"Horn residual {rms * 1000:.1f} mm RMS exceeds {p.max_residual_rms_m * 1000:.0f} mm")
         if not gated:
-            return _Estimate(T_world_camera, "horn", active, rms, float("nan"))
+            return _Estimate(T_world_camera, "horn", active, rms, float("nan"), T_camera_world, every)
         return self._gate(T_world_camera, "horn", active, residual_rms_m=rms,
                           camera=predicted if every else predicted[active])
 
     def _fit(self, points, root_weights, mask):
         """Horn over the markers ``mask`` (None: all) of ``points`` (M, 4, 7, see :meth:`horn`): T_world_camera,
-        every marker's corners in the camera frame at that pose (M, 4, 3), and each marker's RMS distance from its
-        depth corners (M,)."""
+        T_camera_world, every marker's corners in the camera frame at that pose (M, 4, 3), and each marker's RMS
+        distance from its depth corners (M,)."""
         if mask is None:
             result = horn_fit(points.reshape(-1, 7), root_weights.reshape(-1))
         else:
             result = horn_fit(points[mask].reshape(-1, 7), root_weights[mask].reshape(-1))
         if not result:
             return result
-        T = result[0]
-        predicted = (self.world - T[:3, 3]).reshape(-1, 3) @ T[:3, :3]
+        T_world_camera, T_camera_world, _ = result
+        predicted = self.world_h.reshape(-1, 4) @ T_camera_world[:3].T
         offset = predicted - self.depth.corners_camera_m.reshape(-1, 3)
-        marker_rms = np.sqrt((offset * offset).reshape(-1, 12).sum(axis=1) * 0.25)
-        return T, predicted.reshape(-1, 4, 3), marker_rms
+        marker_rms = np.sqrt((offset * offset).reshape(-1, 12) @ _QUARTERS)  # mean over 4 corners of |offset|²
+        return T_world_camera, T_camera_world, predicted.reshape(-1, 4, 3), marker_rms
 
     # --- PnP -----------------------------------------------------------------------------------------
 
@@ -795,7 +825,7 @@ class _Solve:
         (``every_depth``: every marker has depth)."""
         p = self.params
         depth_markers = horn.used
-        T_camera_world = _inverse(horn.T_world_camera)
+        T_camera_world = horn.T_camera_world
         image_markers = depth_markers
         if not every_depth:
             # Markers without depth join if the depth pose already puts them where they are seen.
@@ -808,13 +838,14 @@ class _Solve:
         carried = self.noise is not None
         try:
             refined = _refine(T_camera_world, self.world_h, self.pixels, self.depth, image_markers, depth_markers,
-                              self.camera, self.noise or _Noise(p.pixel_sigma_px, 1.0), rounds=1 if carried else 3)
+                              self.camera, self.noise or _Noise(p.pixel_sigma_px, 1.0), rounds=1 if carried else 3,
+                              every_image=every_depth and horn.every, every_depth=every_depth and horn.every)
         except np.linalg.LinAlgError:
             refined = None
         if refined is None:
             return horn
-        T, noise, camera, reprojection, depth_rms = refined
-        estimate = self._gate(_inverse(T), "fused", image_markers, residual_rms_m=depth_rms, camera=camera,
+        T, noise, nearest_z, reprojection, depth_rms = refined
+        estimate = self._gate(_inverse(T), "fused", image_markers, residual_rms_m=depth_rms, nearest_z_m=nearest_z,
                               reprojection_rms_px=reprojection)
         if not estimate:
             return horn
@@ -825,15 +856,17 @@ class _Solve:
 
     def _gate(self, T_world_camera: np.ndarray, method: str, used: np.ndarray, *,
               residual_rms_m: float = float("nan"), camera: np.ndarray | None = None,
-              reprojection_rms_px: float | None = None) -> _Estimate | _Failure:
-        """Gate a pose. ``camera`` (U, 4, 3): the used markers' corners in the camera frame at that pose, and
-        their RMS reprojection error, where the caller has them."""
+              nearest_z_m: float | None = None, reprojection_rms_px: float | None = None) -> _Estimate | _Failure:
+        """Gate a pose. ``camera`` (U, 4, 3): the used markers' corners in the camera frame at that pose, or their
+        nearest z and RMS reprojection error, where the caller has them."""
         p = self.params
         if not math.isfinite(float(T_world_camera.sum())):
             return _Failure(f"{method}: non-finite pose")
-        if camera is None:
-            camera = _to_camera_from(_inverse(T_world_camera), self.world[used])
-        if camera[..., 2].min() < p.min_z_m:
+        if nearest_z_m is None:
+            if camera is None:
+                camera = _to_camera_from(_inverse(T_world_camera), self.world[used])
+            nearest_z_m = camera[..., 2].min()
+        if nearest_z_m < p.min_z_m:
             return _Failure(f"{method}: pose puts markers behind the camera")
         reprojection = reprojection_rms_px
         if reprojection is None:
@@ -857,132 +890,164 @@ class _Noise:
 
 
 def _refine(T_camera_world, world_h, pixels, depth: _MarkerDepth, image_markers, depth_markers, camera: _Pinhole,
-            noise: _Noise, *, rounds: int, iterations: int = 2):
+            noise: _Noise, *, rounds: int, iterations: int = 2, every_image: bool = False,
+            every_depth: bool = False):
     """Weighted Gauss–Newton on ``T_camera_world``: reprojection residuals / σ_px of the markers
-    ``image_markers`` plus depth residuals / σ_z of the markers ``depth_markers`` (a subset).
+    ``image_markers`` plus depth residuals / σ_z of the markers ``depth_markers`` (a subset); ``every_image``,
+    ``every_depth``: the masks are known to be all true.
 
     The update perturbs camera-frame points, ``X ← X + δθ × X + δt``, with the analytic Jacobian of the pinhole
     projection. ``noise`` gives σ_px and the factor on each corner's depth σ (``depth.sigma_m``); after each
     round both are rescaled by their group's normalised residuals (variance component estimation), so whichever
     of image and depth is the more precise in these frames carries the more weight.
 
-    Returns the pose, the updated noise, and at the pose the image markers' corners in the camera frame
-    (U, 4, 3), their RMS reprojection error and the depth markers' RMS 3D corner residual; or None.
+    Returns the pose, the updated noise, and at the pose the image markers' nearest corner z, their RMS
+    reprojection error and the depth markers' RMS 3D corner residual; or None.
     """
-    observed, sigma_fit = depth.corners_camera_m, depth.sigma_m
-    if image_markers.all():
-        Xh, uv, depth_of_image = world_h.reshape(-1, 4), pixels.reshape(-1, 2), depth_markers
+    # Points as columns (coordinates as rows): the per-point arithmetic then runs along contiguous rows.
+    if every_image and every_depth:  # the usual frame: every marker, each with depth
+        Xh, uv, depth_columns = world_h.reshape(-1, 4).T.copy(), pixels.reshape(-1, 2), slice(None)
+        observed, inverse_sigma = depth.corners_camera_m.reshape(-1, 3).T, depth.inverse_sigma.reshape(-1)
     else:
-        Xh, uv = world_h[image_markers].reshape(-1, 4), pixels[image_markers].reshape(-1, 2)
-        depth_of_image = depth_markers[image_markers]
-    if depth_of_image.all():
-        depth_rows = slice(None)  # a view, not a copy, of every point
-        if len(depth_of_image) < len(observed):
-            observed, sigma_fit = observed[depth_markers], sigma_fit[depth_markers]
-    else:
-        depth_rows = np.repeat(depth_of_image, 4)
-        observed, sigma_fit = observed[depth_markers], sigma_fit[depth_markers]
-    observed, sigma_fit = observed.reshape(-1, 3), sigma_fit.reshape(-1)
-    Xh_depth, z_obs = Xh[depth_rows], observed[:, 2]
+        Xh, uv = world_h[image_markers].reshape(-1, 4).T.copy(), pixels[image_markers].reshape(-1, 2)
+        with_depth = depth_markers[image_markers]
+        depth_columns = slice(None) if with_depth.all() else np.repeat(with_depth, 4)
+        observed = depth.corners_camera_m[depth_markers].reshape(-1, 3).T  # (3, D)
+        inverse_sigma = depth.inverse_sigma[depth_markers].reshape(-1)  # (D,)
+    n = Xh.shape[1]
     sigma_px, depth_factor = noise.pixel_sigma_px, noise.depth_factor
-    n_px, n_z = 2 * len(uv), len(z_obs)
+    n_px, n_z = 2 * n, len(inverse_sigma)
     # Degrees of freedom shared out in proportion: each group loses its share of the 6 pose parameters.
     dof = max(n_px + n_z - 6, 1) / (n_px + n_z)
-    uv_from_centre = uv - camera.centre
-    offsets_px = np.zeros((len(uv), 14))
-    depth_points = np.empty((n_z, 5))  # (x, y, z, 1, z_obs) / σ_z of the world points with depth
+    uv_from_centre = (uv - camera.centre).T  # (2, N)
+    # The per-point features of the Jacobian rows (see _jacobian_maps): the residuals' constant terms are set each
+    # round, the last row is 1, and where a point has no depth its s and z_obs stay 0.
+    features = np.zeros((17, n))
+    features[16] = 1.0
+    normalised_observed = uv_from_centre / camera.focal_column  # (u − cx) / fx, (v − cy) / fy
     T = T_camera_world
     for _ in range(rounds):
-        offsets_px[:, 6::7] = uv_from_centre / sigma_px
-        sigma_z = sigma_fit * depth_factor
-        inverse_sigma_z = 1.0 / sigma_z
-        np.multiply(Xh_depth, inverse_sigma_z[:, None], out=depth_points[:, :4])
-        np.multiply(z_obs, inverse_sigma_z, out=depth_points[:, 4])
-        T = _gauss_newton(T, Xh, _PIXEL_MAP * (camera.focal_columns / sigma_px), offsets_px, depth_points,
-                          iterations)
+        np.divide(uv_from_centre, sigma_px, features[13:15])
+        inverse_sigma_z = inverse_sigma / depth_factor
+        features[15, depth_columns] = observed[2] * inverse_sigma_z
+        T = _gauss_newton(T, Xh, camera.pixel_map / sigma_px + _DEPTH_MAP, features, inverse_sigma_z,
+                          depth_columns, iterations)
         if T is None:
             return None
-        points = Xh @ T[:3].T
-        offset = points[:, :2] / points[:, 2:3] * camera.focal - uv_from_centre  # projected − observed
-        squares = float((offset * offset).sum())
+        points = T[:3] @ Xh
+        offset = points[:2] / points[2] - normalised_observed  # (projected − observed) / focal length
+        # Σ (projected − observed)² over u and v, in pixels
+        squares = camera.fx * camera.fx * float(offset[0] @ offset[0]) + camera.fy * camera.fy * float(offset[1] @ offset[1])
         sigma_px *= math.sqrt(min(max(squares / (sigma_px * sigma_px) / (n_px * dof), 1e-4), 1e4))
-        residual = points[depth_rows] - observed
+        residual = (points if isinstance(depth_columns, slice) else points[:, depth_columns]) - observed
         if n_z:
-            z_residual = residual[:, 2] / sigma_z
-            v_z = float((z_residual * z_residual).sum()) / (n_z * dof)
+            z_residual = residual[2] * inverse_sigma_z
+            v_z = float(z_residual @ z_residual) / (n_z * dof)
             depth_factor *= math.sqrt(min(max(v_z, 1e-4), 1e4))
     # Every marker has 4 corners: the RMS over markers of their RMS over corners is the RMS over corners.
-    reprojection = math.sqrt(squares / len(uv))
-    depth_rms = math.sqrt(float((residual * residual).sum()) / n_z)
-    return T, _Noise(sigma_px, depth_factor), points.reshape(-1, 4, 3), reprojection, depth_rms
+    reprojection = math.sqrt(squares / n)
+    residual = residual.ravel()
+    depth_rms = math.sqrt(float(residual @ residual) / n_z)
+    return T, _Noise(sigma_px, depth_factor), cv2.minMaxLoc(points[2])[0], reprojection, depth_rms
 
 
 def _jacobian_maps():
-    """Linear maps that give Gauss–Newton's Jacobian rows, and residual, from a few products per iteration.
+    """Linear maps that give Gauss–Newton's Jacobian rows and residuals from one product per iteration.
 
-    Pixel rows: the outer product of ``w = (a, b, 1, 1/z)`` with itself (16 features, a = x/z, b = y/z) times
-    ``_PIXEL_MAP``, its columns scaled by fx/σ (the first 7) and fy/σ (the last 7), gives per point u's Jacobian
-    row (columns δθ, δt) and u's residual, observed − projected, without its constant term; then the same for v.
-    u: (−ab, 1 + a², −b, 1/z, 0, −a/z | −a); v: (−(1 + b²), ab, a, 0, 1/z, −b/z | −b). Depth rows: the
-    homogeneous camera point (x, y, z, 1) times ``_DEPTH_MAP`` gives (y, −x, 0, 0, 0, 1 | −z).
+    Per point, 17 features: the 9 products of (a, b, 1/z) with (s, a, b); s, a, b, 1/z; (u − cx)/σ_px,
+    (v − cy)/σ_px, z_obs/σ_z; 1 — with a = x/z, b = y/z (camera frame), s = z/σ_z (0 without depth). The map
+    (21, 17), ``_PIXEL_MAP`` with its u rows scaled by fx/σ_px and v rows by fy/σ_px plus ``_DEPTH_MAP``, takes them
+    to the point's rows of u, v and z, ordered (column, u / v / z) for the columns (δθ, δt, residual), the
+    residual being observed − projected:
+
+    u: fx/σ_px (−ab, 1 + a², −b, 1/z, 0, −a/z | −a) + (0, …, 0 | (u − cx)/σ_px);
+    v: fy/σ_px (−(1 + b²), ab, a, 0, 1/z, −b/z | −b) + (0, …, 0 | (v − cy)/σ_px);
+    z: (y, −x, 0, 0, 0, 1 | z_obs − z) / σ_z, with x/σ_z = a s, y/σ_z = b s, 1/σ_z = s/z.
     """
-    a, b, one, inverse_z = range(4)
-    u_row = [((a, b, -1),), ((one, one, 1), (a, a, 1)), ((b, one, -1),), ((inverse_z, one, 1),), (),
-             ((a, inverse_z, -1),), ((a, one, -1),)]
-    v_row = [((one, one, -1), (b, b, -1)), ((a, b, 1),), ((a, one, 1),), (), ((inverse_z, one, 1),),
-             ((b, inverse_z, -1),), ((b, one, -1),)]
-    pixel = np.zeros((16, 14))
-    for first, row in ((0, u_row), (7, v_row)):
-        for column, terms in enumerate(row):
-            for i, j, sign in terms:
-                pixel[4 * i + j, first + column] = sign
-    depth = np.zeros((4, 7))
-    depth[1, 0], depth[0, 1], depth[3, 5], depth[2, 6] = 1, -1, 1, -1
+    a_s, a_a, a_b, b_s, b_a, b_b, iz_s, iz_a, iz_b, s, a, b, iz, u0, v0, z0, one = range(17)
+    rows = {
+        0: [((a_b, -1),), ((one, 1), (a_a, 1)), ((b, -1),), ((iz, 1),), (), ((iz_a, -1),), ((a, -1),)],
+        1: [((one, -1), (b_b, -1)), ((a_b, 1),), ((a, 1),), (), ((iz, 1),), ((iz_b, -1),), ((b, -1),)],
+        2: [((b_s, 1),), ((a_s, -1),), (), (), (), ((iz_s, 1),), ((s, -1),)],
+    }
+    pixel, depth = np.zeros((21, 17)), np.zeros((21, 17))
+    for kind, columns in rows.items():
+        for column, terms in enumerate(columns):
+            for feature, sign in terms:
+                (depth if kind == 2 else pixel)[3 * column + kind, feature] = sign
+    # The residuals' constant terms enter as they are (in _DEPTH_MAP, which is not scaled by fx/σ_px, fy/σ_px).
+    depth[3 * 6 + 0, u0] = depth[3 * 6 + 1, v0] = depth[3 * 6 + 2, z0] = 1.0
     return pixel, depth
 
 
 _PIXEL_MAP, _DEPTH_MAP = _jacobian_maps()
 
 
-def _gauss_newton(T_camera_world, Xh, pixel_map, offsets_px, depth_points, iterations):
+def _gauss_newton(T_camera_world, Xh, row_map, features, inverse_sigma_z, depth_columns, iterations):
     """``iterations`` Gauss–Newton steps from ``T_camera_world``; the new pose, or None.
 
-    ``Xh`` (N, 4): homogeneous world points seen in the image; ``pixel_map`` (16, 14) and ``offsets_px`` (N, 14):
-    the map from their features to their weighted Jacobian rows and residuals (see :func:`_jacobian_maps`) and
-    the residuals' constant terms (columns 6 and 13). ``depth_points`` (D, 5): the homogeneous world points with
-    depth and their observed z, divided by their depth σ. The Jacobian and residuals go into one (2N + D, 7)
-    array, whose Gram matrix is at once JᵀJ and Jᵀr: on a few dozen points the count of numpy calls, not the
-    arithmetic, is the cost.
+    ``Xh`` (4, N): homogeneous world points, one per column; ``row_map`` (21, 17) and ``features`` (17, N): the
+    map from the points' features to their weighted Jacobian rows and residuals, and the features' buffer with
+    the residuals' constant terms and the row of ones filled in (see :func:`_jacobian_maps`);
+    ``inverse_sigma_z`` (D,): 1/σ_z of the points ``depth_columns``. The rows come out of one product as a
+    (7, 3N) array whose Gram matrix is at once JᵀJ and Jᵀr: on a few dozen points the count of numpy calls, not
+    the arithmetic, is the cost (and 4×4 arithmetic is cheaper in Python floats).
     """
-    n = len(Xh)
-    system = np.empty((2 * n + len(depth_points), 7))
-    pixel_rows, depth_rows = system[:2 * n].reshape(n, 14), system[2 * n:]
-    depth_map = np.zeros((5, 7))
-    depth_map[4, 6] = 1.0  # + z_obs / σ_z
-    T = T_camera_world.copy()
+    n = Xh.shape[1]
+    system = np.empty((21, n))
+    rows = system.reshape(7, 3 * n)
+    products = features[:9].reshape(3, 3, n)
+    (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z), _ = T_camera_world.tolist()
+    # Rows (x, y, 1, z) of the pose, so that one division by z gives a, b and 1/z.
+    T = np.array([r00, r01, r02, x, r10, r11, r12, y, 0.0, 0.0, 0.0, 1.0, r20, r21, r22, z]).reshape(4, 4)
     for _ in range(iterations):
-        X = Xh @ T.T  # (x, y, z, 1), camera frame
-        z = X[:, 2:3]
-        if z.min() <= 0:
+        X = T @ Xh
+        depth = X[3]
+        if cv2.minMaxLoc(depth)[0] <= 0:
             return None
-        w = X / z
-        np.matmul((w[:, :, None] * w[:, None, :]).reshape(n, 16), pixel_map, pixel_rows)
-        pixel_rows += offsets_px
-        np.matmul(T.T, _DEPTH_MAP, depth_map[:4])
-        np.matmul(depth_points, depth_map, depth_rows)
-        gram = system.T @ system
+        np.divide(X[:3], depth, features[10:13])  # a, b, 1/z
+        if isinstance(depth_columns, slice):
+            np.multiply(depth, inverse_sigma_z, features[9])  # s = z / σ_z
+        else:
+            features[9, depth_columns] = depth[depth_columns] * inverse_sigma_z
+        np.multiply(features[10:13, None], features[None, 9:12], products)  # (a, b, 1/z) ⊗ (s, a, b)
+        np.matmul(row_map, features, system)
+        gram = cv2.mulTransposed(rows, False)
         # A non-finite or singular system (degenerate geometry) makes no step: None, or LinAlgError as from
         # numpy.linalg.solve; either way the caller keeps its start.
         solved, step = cv2.solve(gram[:6, :6], gram[:6, 6:], flags=cv2.DECOMP_LU)
         if not solved:
             raise np.linalg.LinAlgError("Singular matrix")
-        step = step.reshape(6)
-        T[:3] = cv2.Rodrigues(step[:3])[0] @ T[:3]
-        T[:3, 3] += step[3:]
-        d = step.tolist()
+        d = step.ravel().tolist()
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = _matrix_from_rotvec(d[0], d[1], d[2])
+        # (R, t) ← (dR R, dR t + δt)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22, x, y, z = (
+            a00 * r00 + a01 * r10 + a02 * r20, a00 * r01 + a01 * r11 + a02 * r21, a00 * r02 + a01 * r12 + a02 * r22,
+            a10 * r00 + a11 * r10 + a12 * r20, a10 * r01 + a11 * r11 + a12 * r21, a10 * r02 + a11 * r12 + a12 * r22,
+            a20 * r00 + a21 * r10 + a22 * r20, a20 * r01 + a21 * r11 + a22 * r21, a20 * r02 + a21 * r12 + a22 * r22,
+            a00 * x + a01 * y + a02 * z + d[3], a10 * x + a11 * y + a12 * z + d[4], a20 * x + a21 * y + a22 * z + d[5])
+        T = np.array([r00, r01, r02, x, r10, r11, r12, y, 0.0, 0.0, 0.0, 1.0, r20, r21, r22, z]).reshape(4, 4)
         if max(abs(d[0]), abs(d[1]), abs(d[2])) < 1e-8 and max(abs(d[3]), abs(d[4]), abs(d[5])) < 1e-7:
             break
-    return T if np.isfinite(T).all() else None
+    if not math.isfinite(r00 + r01 + r02 + r10 + r11 + r12 + r20 + r21 + r22 + x + y + z):
+        return None
+    return np.array([r00, r01, r02, x, r10, r11, r12, y, r20, r21, r22, z, 0.0, 0.0, 0.0, 1.0]).reshape(4, 4)
+
+
+def _matrix_from_rotvec(x: float, y: float, z: float):
+    """Rotation matrix rows of a rotation vector, by OpenCV's ``Rodrigues`` formula (the same arithmetic)."""
+    theta = math.sqrt(x * x + y * y + z * z)
+    if theta < _DBL_EPSILON:
+        return ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    c, s = math.cos(theta), math.sin(theta)
+    c1 = 1.0 - c
+    x, y, z = x / theta, y / theta, z / theta
+    return ((c + c1 * (x * x), c1 * (x * y) - s * z, c1 * (x * z) + s * y),
+            (c1 * (x * y) + s * z, c + c1 * (y * y), c1 * (y * z) - s * x),
+            (c1 * (x * z) - s * y, c1 * (y * z) + s * x, c + c1 * (z * z)))
+
+
+_DBL_EPSILON = float(np.finfo(np.float64).eps)
 
 
 # --- helpers ----------------------------------------------------------------------------------------
@@ -1001,8 +1066,11 @@ def _median(values: list[float]) -> float:
 
 
 def _rms(values: np.ndarray) -> float:
-    """Root mean square of a 1D array (the same summation as np.mean)."""
-    return math.sqrt(float((values * values).sum()) / len(values))
+    """Root mean square of a 1D array."""
+    return math.sqrt(float(values @ values) / len(values))
+
+
+_QUARTERS = np.full(12, 0.25)
 
 
 def _inverse(T: np.ndarray) -> np.ndarray:

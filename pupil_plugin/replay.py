@@ -30,6 +30,7 @@ import heapq
 import json
 import math
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -75,6 +76,10 @@ OUTPUT_STREAMS = {
 }
 WORLD, OPENNESS, GAZE = 0, 1, 2  # the pipeline's own tie-break order at equal timestamps
 _PREFETCH_FRAMES = 6
+#: While the decoding threads run: the pipeline thread is Python-heavy and keeps the GIL for up to the interpreter's
+#: switch interval (5 ms) whenever a decoder, back from C, wants it for a few lines of Python; 1 ms measured 4.4× →
+#: 4.8× real time on the 60 s pick-and-place replay (0.2 ms: no better). Restored when the replay ends.
+_PREFETCH_SWITCH_INTERVAL_S = 0.001
 
 
 # --- results ----------------------------------------------------------------------------------------------------
@@ -639,9 +644,13 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
 
     report = None if progress is None else (lambda t: progress(max(0.0, t - info.start_time_synced_s),
                                                               info.duration_s))
+    switch_interval_s = sys.getswitchinterval()
+    if prefetch:
+        sys.setswitchinterval(_PREFETCH_SWITCH_INTERVAL_S)
     try:
         feed(pipeline, events(), on_output=on_output, timer=inputs.timer, progress=report)
     finally:
+        sys.setswitchinterval(switch_interval_s)
         inputs.close()
     status = pipeline.status
     return ReplayResult(

@@ -325,3 +325,13 @@ def test_feed_flushes_at_the_end(recording):
     seen = []
     feed(pipeline, iter(()), on_output=lambda t, out: seen.append(t))
     assert seen == [None]
+
+
+def test_the_replay_restores_the_interpreters_switch_interval(recording):
+    import sys
+
+    before = sys.getswitchinterval()
+    seen = []
+    run_replay(recording, gaze_config(), progress=lambda *_: seen.append(sys.getswitchinterval()))
+    assert sys.getswitchinterval() == before
+    assert seen and all(interval == pytest.approx(0.001) for interval in seen)  # short while decoders run

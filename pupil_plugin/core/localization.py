@@ -319,8 +319,16 @@ class HeadsetLocalizer:
         self._size = intrinsics.size
         corners = marker_map.corners_world_m
         self._corners_world_h = np.concatenate((corners, np.ones((*corners.shape[:2], 1))), axis=2)
-        self._normal_offsets = np.einsum("nd,nd->n", marker_map.normals_world, corners.mean(axis=1))  # n · c
+        self._corners_world_columns = self._corners_world_h.reshape(-1, 4).T.copy()  # (4, 4N)
+        self._corner_columns = np.arange(4 * len(corners)).reshape(-1, 4)  # each marker's columns there
+        # Each map marker's normal n (out of its face) and n · c for its centre c, world frame: facing tests in
+        # Python floats, cheaper than numpy calls for a few dozen markers.
+        offsets = np.einsum("nd,nd->n", marker_map.normals_world, corners.mean(axis=1))
+        self._facing = [(*n, o) for n, o in zip(marker_map.normals_world.tolist(), offsets.tolist())]
         self._image_max_px = (intrinsics.width - 1.0, intrinsics.height - 1.0)
+        # Map index of each id from 0 to the largest in the map (-1: not in it); other ids go by the dict.
+        self._index_of_id = np.full(max(int(marker_map.ids.max(initial=-1)) + 1, 0), -1, np.int64)
+        self._index_of_id[marker_map.ids[marker_map.ids >= 0]] = np.flatnonzero(marker_map.ids >= 0)
         self._view_min_z_m = max(params.min_z_m, 1e-9)  # CameraIntrinsics.project gives NaN for z <= 1e-9
         other = marker_map.other_marker_size_m
         self._other_size_m = float("nan") if other is None else float(other)
@@ -395,9 +403,13 @@ class HeadsetLocalizer:
             return NoEstimate("no markers detected", t, (), detections)
         ids = detections.ids
         id_list = ids.tolist()
-        find = self.marker_map._index.get
-        index_list = [find(i, -1) for i in id_list]
-        index = np.array(index_list, dtype=np.int64)
+        if 0 <= min(id_list) and max(id_list) < len(self._index_of_id):
+            index = self._index_of_id[ids]
+            index_list = index.tolist()
+        else:
+            find = self.marker_map._index.get
+            index_list = [find(i, -1) for i in id_list]
+            index = np.array(index_list, dtype=np.int64)
         duplicated = _duplicates(id_list) if len(set(id_list)) < n else ()
         rejected: list[tuple[int, str]] = []
         rows = None  # None: every detection is a distinct map marker (the usual frame)
@@ -414,7 +426,7 @@ class HeadsetLocalizer:
             pixels, marker_ids, used_index = detections.undistorted_px, ids, index
         else:
             pixels, marker_ids, used_index = detections.undistorted_px[rows], ids[rows], index[rows]
-        world_h = self._corners_world_h[used_index]
+        world_h = self._corners_world_h.take(used_index, axis=0)
 
         depth = None
         if depth_m is None:
@@ -423,9 +435,9 @@ class HeadsetLocalizer:
             pnp = self.params.method == "pnp"
             if rows is None and not pnp:  # every detection a distinct map marker: all are measured
                 measured = None
-                sizes = self.marker_map.sizes_m[index]
+                sizes = self.marker_map.sizes_m.take(index)
                 corners_px, undistorted_px = detections.corners_px.copy(), detections.undistorted_px.copy()
-                expected_normals = None if normals_camera is None else normals_camera[index]
+                expected_normals = None if normals_camera is None else normals_camera.take(index, axis=0)
             else:
                 in_map = index >= 0
                 sizes = np.full(n, self._other_size_m)
@@ -464,7 +476,7 @@ class HeadsetLocalizer:
             return NoEstimate(estimate.reason, t, tuple(rejected + solve.rejected), detections)
         self._T_camera_world = estimate.T_camera_world
         used = estimate.used
-        every = bool(used.all())
+        every = estimate.every or bool(used.all())
         if not every:
             explained = {marker_id for marker_id, _ in solve.rejected}
             for k in np.flatnonzero(~used).tolist():
@@ -472,17 +484,10 @@ class HeadsetLocalizer:
                 if marker_id not in explained:
                     reason = depth.reasons[k] if depth is not None and depth.reasons[k] else "not used"
                     solve.rejected.append((marker_id, reason))
-        return LocalizationResult(
-            T_world_camera=estimate.T_world_camera,
-            t_pupil_s=t,
-            method=estimate.method,
-            residual_rms_m=estimate.residual_rms_m,
-            reprojection_rms_px=estimate.reprojection_rms_px,
-            markers_used=tuple(id_list if every and rows is None else marker_ids[used].tolist()),
-            markers_rejected=tuple(rejected + solve.rejected),
-            detections=detections,
-            corners_camera_m=corners_camera,
-        )
+        return LocalizationResult(  # positional: a frozen dataclass's keywords cost more than its fields
+            estimate.T_world_camera, t, estimate.method, estimate.residual_rms_m, estimate.reprojection_rms_px,
+            tuple(id_list if every and rows is None else marker_ids[used].tolist()), tuple(rejected + solve.rejected),
+            detections, corners_camera)
 
     # --- prediction, memory, smoothing ---------------------------------------------------------------
 
@@ -501,11 +506,13 @@ class HeadsetLocalizer:
         if len(self._raw) < 2 or not 0 < dt_previous <= self.params.max_prediction_age_s:
             return latest.camera_world(), latest.T_world_camera[:3, 3].tolist()
         # The camera's motion over the last frame, in its own frame, scaled to this frame's interval.
-        motion = self._raw[0].camera_world() @ latest.T_world_camera
+        m00, m01, m02, sx, m10, m11, m12, sy, m20, m21, m22, sz = \
+            (self._raw[0].camera_world() @ latest.T_world_camera).ravel()[:12].tolist()
         fraction = (t - latest.t_pupil_s) / dt_previous
-        x, y, z = (cv2.Rodrigues(motion[:3, :3])[0] * fraction).ravel().tolist()
-        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = _matrix_from_rotvec(x, y, z)
-        sx, sy, sz = (motion[:3, 3] * fraction).tolist()
+        x, y, z = _rotvec_from_matrix(m00, m01, m02, m10, m11, m12, m20, m21, m22)
+        (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = _matrix_from_rotvec(x * fraction, y * fraction,
+                                                                                 z * fraction)
+        sx, sy, sz = sx * fraction, sy * fraction, sz * fraction
         # predicted = latest · [[dR, s], [0, 1]], so its inverse is [[dRᵀ, −dRᵀ s], [0, 1]] · latest⁻¹.
         T_camera_world = np.array([
             a00, a10, a20, -(a00 * sx + a10 * sy + a20 * sz),
@@ -524,22 +531,26 @@ class HeadsetLocalizer:
         if pose is None:
             return None, None, None
         T_camera_world, position = pose
-        corners = self._corners_world_h.reshape(-1, 4) @ T_camera_world[:3].T
+        if not self._facing:  # an empty map
+            return np.zeros(0, np.int64), np.zeros((0, 4, 2)), np.zeros((0, 3))
+        corners = T_camera_world[:3] @ self._corners_world_columns  # (3, 4N), one corner per column
         normals = self.marker_map.normals_world @ T_camera_world[:3, :3].T  # out of the face, camera frame
         # Markers seen from behind, or behind the camera, cannot be detected: do not look for them. Facing the
         # camera: n · (c − t) < 0 for the normal n (out of the face), centre c and camera position t.
-        keep = self.marker_map.normals_world @ np.array(position) > self._normal_offsets
-        if cv2.minMaxLoc(corners[:, 2])[0] <= self._view_min_z_m:  # some corner is not in front
-            keep &= corners[:, 2].reshape(-1, 4).min(axis=1) > self._view_min_z_m
-        if keep.all():
+        x, y, z = position
+        keep = [k for k, (n0, n1, n2, offset) in enumerate(self._facing) if n0 * x + n1 * y + n2 * z > offset]
+        if cv2.minMaxLoc(corners[2])[0] <= self._view_min_z_m:  # some corner is not in front
+            in_front = (corners[2].reshape(-1, 4).min(axis=1) > self._view_min_z_m).tolist()
+            keep = [k for k in keep if in_front[k]]
+        if len(keep) == len(self._facing):
             ids = self.marker_map.ids.copy()
-        elif keep.any():
-            ids, corners = self.marker_map.ids[keep], corners.reshape(-1, 4, 3)[keep].reshape(-1, 3)
+        elif keep:
+            ids, corners = self.marker_map.ids.take(keep), corners.take(self._corner_columns[keep].ravel(), axis=1)
         else:
             return np.zeros(0, np.int64), np.zeros((0, 4, 2)), normals
-        pixels = self._camera.project(corners)  # (4M, 1, 2)
+        pixels = self._camera.project(corners)  # (4M, 2)
         # 255 for a corner on the image (NaN is not); markers with all four in.
-        on_image = cv2.inRange(pixels, (0.0, 0.0), self._image_max_px)
+        on_image = cv2.inRange(pixels.reshape(-1, 1, 2), (0.0, 0.0), self._image_max_px)
         pixels = pixels.reshape(-1, 4, 2)
         if cv2.countNonZero(on_image) == len(on_image):
             return ids, pixels, normals
@@ -588,17 +599,38 @@ class _Pinhole:
         self.cx, self.cy = float(intrinsics.K[0, 2]), float(intrinsics.K[1, 2])
         self.focal = np.array([self.fx, self.fy])
         self.focal_column = self.focal[:, None]
-        # _PIXEL_MAP's u rows scaled by fx, v rows by fy
-        self.pixel_map = _PIXEL_MAP * np.array([self.fx, self.fy, 0.0] * 7)[:, None]
+        # The Jacobian map of _gauss_newton: _PIXEL_MAP's u rows scaled by fx, v rows by fy, then _DEPTH_MAP.
+        self.row_map = _PIXEL_MAP * np.array([self.fx, self.fy, 0.0] * 7)[:, None] + _DEPTH_MAP
         self.centre = np.array([self.cx, self.cy])
         self.image_max_px = np.array(intrinsics.size, dtype=np.float64) - 1
+        self.centre_column = self.centre[:, None]
         self._zero = np.zeros(3)
+        coefficients = np.asarray(intrinsics.D, dtype=np.float64).ravel().tolist()
+        self._radial_tangential = None
+        if len(coefficients) in (4, 5):
+            k1, k2, p1, p2, k3 = (coefficients + [0.0])[:5]
+            self._radial_tangential = (k1, k2, k3, np.array([2 * p2, 2 * p1]), np.array([[p2], [p1]]))
 
     def project(self, points_camera_m: np.ndarray) -> np.ndarray:
-        """Distorted pixels (N, 1, 2) of camera-frame points (N, 3) with z > 1e-9 (as ``CameraIntrinsics.project``)."""
+        """Distorted pixels (N, 2) of camera-frame points (3, N), one per column, with z > 1e-9 (as
+        ``CameraIntrinsics.project``: OpenCV's model, to rounding)."""
+        xy = points_camera_m[:2] / points_camera_m[2]
         if self.distorted:
-            return cv2.projectPoints(points_camera_m, self._zero, self._zero, self.K, self.D)[0]
-        return (points_camera_m[:, :2] / points_camera_m[:, 2:3] * self.focal + self.centre)[:, None]
+            if self._radial_tangential is None:  # OpenCV's rational, prism or tilt terms
+                return cv2.projectPoints(np.ascontiguousarray(points_camera_m.T), self._zero, self._zero, self.K,
+                                         self.D).reshape(-1, 2)
+            k1, k2, k3, tangential, tangential_r2 = self._radial_tangential
+            # x' = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2x²), y' likewise, as
+            # (x, y) (radial + 2 p2 x + 2 p1 y) + r² (p2, p1): a few calls for every point at once.
+            squares = xy * xy
+            r2 = squares[0] + squares[1]
+            factor = ((k3 * r2 + k2) * r2 + k1) * r2 + 1.0
+            factor += tangential @ xy
+            xy *= factor
+            xy += tangential_r2 * r2
+        xy *= self.focal_column
+        xy += self.centre_column
+        return xy.T.copy()
 
     def undistorted_px(self, points_camera_m: np.ndarray) -> np.ndarray:
         """Ideal-pinhole pixels (..., 2) of camera-frame points (..., 3); non-finite behind z = 0."""
@@ -844,11 +876,12 @@ class _Solve:
             refined = None
         if refined is None:
             return horn
-        T, noise, nearest_z, reprojection, depth_rms = refined
-        estimate = self._gate(_inverse(T), "fused", image_markers, residual_rms_m=depth_rms, nearest_z_m=nearest_z,
-                              reprojection_rms_px=reprojection)
+        (T_camera_world, T_world_camera), noise, nearest_z, reprojection, depth_rms = refined
+        estimate = self._gate(T_world_camera, "fused", image_markers, residual_rms_m=depth_rms, nearest_z_m=nearest_z,
+                              reprojection_rms_px=reprojection, finite=True)
         if not estimate:
             return horn
+        estimate.T_camera_world, estimate.every = T_camera_world, every_depth and horn.every
         self.noise = noise
         return estimate
 
@@ -856,11 +889,12 @@ class _Solve:
 
     def _gate(self, T_world_camera: np.ndarray, method: str, used: np.ndarray, *,
               residual_rms_m: float = float("nan"), camera: np.ndarray | None = None,
-              nearest_z_m: float | None = None, reprojection_rms_px: float | None = None) -> _Estimate | _Failure:
+              nearest_z_m: float | None = None, reprojection_rms_px: float | None = None,
+              finite: bool = False) -> _Estimate | _Failure:
         """Gate a pose. ``camera`` (U, 4, 3): the used markers' corners in the camera frame at that pose, or their
-        nearest z and RMS reprojection error, where the caller has them."""
+        nearest z and RMS reprojection error, where the caller has them; ``finite``: the pose is known finite."""
         p = self.params
-        if not math.isfinite(float(T_world_camera.sum())):
+        if not finite and not math.isfinite(float(T_world_camera.sum())):
             return _Failure(f"{method}: non-finite pose")
         if nearest_z_m is None:
             if camera is None:
@@ -881,12 +915,14 @@ class _Solve:
         return _Estimate(T_world_camera, method, used, residual_rms_m, reprojection)
 
 
-@dataclass(frozen=True)
 class _Noise:
     """Noise the fused refinement weighs with: σ of a corner pixel, and a factor on each corner's depth σ."""
 
-    pixel_sigma_px: float
-    depth_factor: float
+    __slots__ = ("pixel_sigma_px", "depth_factor")
+
+    def __init__(self, pixel_sigma_px: float, depth_factor: float):
+        self.pixel_sigma_px = pixel_sigma_px
+        self.depth_factor = depth_factor
 
 
 def _refine(T_camera_world, world_h, pixels, depth: _MarkerDepth, image_markers, depth_markers, camera: _Pinhole,
@@ -901,8 +937,8 @@ def _refine(T_camera_world, world_h, pixels, depth: _MarkerDepth, image_markers,
     round both are rescaled by their group's normalised residuals (variance component estimation), so whichever
     of image and depth is the more precise in these frames carries the more weight.
 
-    Returns the pose, the updated noise, and at the pose the image markers' nearest corner z, their RMS
-    reprojection error and the depth markers' RMS 3D corner residual; or None.
+    Returns the pose (T_camera_world and its inverse), the updated noise, and at the pose the image markers'
+    nearest corner z, their RMS reprojection error and the depth markers' RMS 3D corner residual; or None.
     """
     # Points as columns (coordinates as rows): the per-point arithmetic then runs along contiguous rows.
     if every_image and every_depth:  # the usual frame: every marker, each with depth
@@ -919,55 +955,64 @@ def _refine(T_camera_world, world_h, pixels, depth: _MarkerDepth, image_markers,
     n_px, n_z = 2 * n, len(inverse_sigma)
     # Degrees of freedom shared out in proportion: each group loses its share of the 6 pose parameters.
     dof = max(n_px + n_z - 6, 1) / (n_px + n_z)
-    uv_from_centre = (uv - camera.centre).T  # (2, N)
-    # The per-point features of the Jacobian rows (see _jacobian_maps): the residuals' constant terms are set each
-    # round, the last row is 1, and where a point has no depth its s and z_obs stay 0.
-    features = np.zeros((17, n))
+    # The per-point features of the Jacobian rows (see _jacobian_maps); where a point has no depth, its s and
+    # z_obs/σ_z stay 0.
+    features = np.empty((17, n))
     features[16] = 1.0
-    normalised_observed = uv_from_centre / camera.focal_column  # (u − cx) / fx, (v − cy) / fy
+    if not isinstance(depth_columns, slice):
+        features[9] = features[15] = 0.0
+    normalised_observed = features[13:15]
+    np.divide((uv - camera.centre).T, camera.focal_column, normalised_observed)  # (u − cx) / fx, (v − cy) / fy
     T = T_camera_world
     for _ in range(rounds):
-        np.divide(uv_from_centre, sigma_px, features[13:15])
-        inverse_sigma_z = inverse_sigma / depth_factor
-        features[15, depth_columns] = observed[2] * inverse_sigma_z
-        T = _gauss_newton(T, Xh, camera.pixel_map / sigma_px + _DEPTH_MAP, features, inverse_sigma_z,
-                          depth_columns, iterations)
-        if T is None:
+        # Every row times σ_px (pixel rows by fx, fy instead of fx/σ_px, fy/σ_px; depth rows by σ_px/σ_z): the same
+        # step, and the map stays the camera's.
+        scaled = inverse_sigma * (sigma_px / depth_factor)  # σ_px / σ_z
+        if isinstance(depth_columns, slice):
+            np.multiply(observed[2], scaled, features[15])
+        else:
+            features[15, depth_columns] = observed[2] * scaled
+        pose = _gauss_newton(T, Xh, camera.row_map, features, scaled, depth_columns, iterations)
+        if pose is None:
             return None
+        T = pose[0]
         points = T[:3] @ Xh
         offset = points[:2] / points[2] - normalised_observed  # (projected − observed) / focal length
-        # Σ (projected − observed)² over u and v, in pixels
-        squares = camera.fx * camera.fx * float(offset[0] @ offset[0]) + camera.fy * camera.fy * float(offset[1] @ offset[1])
+        offset *= camera.focal_column
+        offset = offset.ravel()
+        squares = float(offset @ offset)  # Σ (projected − observed)² over u and v, in pixels
+        sigma_before = sigma_px
         sigma_px *= math.sqrt(min(max(squares / (sigma_px * sigma_px) / (n_px * dof), 1e-4), 1e4))
         residual = (points if isinstance(depth_columns, slice) else points[:, depth_columns]) - observed
         if n_z:
-            z_residual = residual[2] * inverse_sigma_z
-            v_z = float(z_residual @ z_residual) / (n_z * dof)
+            z_residual = residual[2] * scaled  # σ_px (z − z_obs) / σ_z
+            v_z = float(z_residual @ z_residual) / (sigma_before * sigma_before) / (n_z * dof)
             depth_factor *= math.sqrt(min(max(v_z, 1e-4), 1e4))
     # Every marker has 4 corners: the RMS over markers of their RMS over corners is the RMS over corners.
     reprojection = math.sqrt(squares / n)
     residual = residual.ravel()
     depth_rms = math.sqrt(float(residual @ residual) / n_z)
-    return T, _Noise(sigma_px, depth_factor), cv2.minMaxLoc(points[2])[0], reprojection, depth_rms
+    return pose, _Noise(sigma_px, depth_factor), cv2.minMaxLoc(points[2])[0], reprojection, depth_rms
 
 
 def _jacobian_maps():
     """Linear maps that give Gauss–Newton's Jacobian rows and residuals from one product per iteration.
 
-    Per point, 17 features: the 9 products of (a, b, 1/z) with (s, a, b); s, a, b, 1/z; (u − cx)/σ_px,
-    (v − cy)/σ_px, z_obs/σ_z; 1 — with a = x/z, b = y/z (camera frame), s = z/σ_z (0 without depth). The map
-    (21, 17), ``_PIXEL_MAP`` with its u rows scaled by fx/σ_px and v rows by fy/σ_px plus ``_DEPTH_MAP``, takes them
-    to the point's rows of u, v and z, ordered (column, u / v / z) for the columns (δθ, δt, residual), the
-    residual being observed − projected:
+    Per point, 17 features: the 9 products of (a, b, 1/z) with (s, a, b); s, a, b, 1/z; (u − cx)/fx,
+    (v − cy)/fy, z_obs σ_px/σ_z; 1 — with a = x/z, b = y/z (camera frame), s = z σ_px/σ_z (0 without depth). The map
+    (21, 17), ``_PIXEL_MAP`` with its u rows scaled by fx and v rows by fy plus ``_DEPTH_MAP``, takes them to the
+    point's rows of u, v and z, ordered (column, u / v / z) for the columns (δθ, δt, residual), the residual being
+    observed − projected, each row times σ_px (which leaves the Gauss–Newton step as it is):
 
-    u: fx/σ_px (−ab, 1 + a², −b, 1/z, 0, −a/z | −a) + (0, …, 0 | (u − cx)/σ_px);
-    v: fy/σ_px (−(1 + b²), ab, a, 0, 1/z, −b/z | −b) + (0, …, 0 | (v − cy)/σ_px);
-    z: (y, −x, 0, 0, 0, 1 | z_obs − z) / σ_z, with x/σ_z = a s, y/σ_z = b s, 1/σ_z = s/z.
+    u: fx (−ab, 1 + a², −b, 1/z, 0, −a/z | (u − cx)/fx − a);
+    v: fy (−(1 + b²), ab, a, 0, 1/z, −b/z | (v − cy)/fy − b);
+    z: (y, −x, 0, 0, 0, 1 | z_obs − z) σ_px/σ_z, with x σ_px/σ_z = a s, y σ_px/σ_z = b s, σ_px/σ_z = s/z,
+    s = z σ_px/σ_z.
     """
     a_s, a_a, a_b, b_s, b_a, b_b, iz_s, iz_a, iz_b, s, a, b, iz, u0, v0, z0, one = range(17)
     rows = {
-        0: [((a_b, -1),), ((one, 1), (a_a, 1)), ((b, -1),), ((iz, 1),), (), ((iz_a, -1),), ((a, -1),)],
-        1: [((one, -1), (b_b, -1)), ((a_b, 1),), ((a, 1),), (), ((iz, 1),), ((iz_b, -1),), ((b, -1),)],
+        0: [((a_b, -1),), ((one, 1), (a_a, 1)), ((b, -1),), ((iz, 1),), (), ((iz_a, -1),), ((u0, 1), (a, -1))],
+        1: [((one, -1), (b_b, -1)), ((a_b, 1),), ((a, 1),), (), ((iz, 1),), ((iz_b, -1),), ((v0, 1), (b, -1))],
         2: [((b_s, 1),), ((a_s, -1),), (), (), (), ((iz_s, 1),), ((s, -1),)],
     }
     pixel, depth = np.zeros((21, 17)), np.zeros((21, 17))
@@ -975,21 +1020,20 @@ def _jacobian_maps():
         for column, terms in enumerate(columns):
             for feature, sign in terms:
                 (depth if kind == 2 else pixel)[3 * column + kind, feature] = sign
-    # The residuals' constant terms enter as they are (in _DEPTH_MAP, which is not scaled by fx/σ_px, fy/σ_px).
-    depth[3 * 6 + 0, u0] = depth[3 * 6 + 1, v0] = depth[3 * 6 + 2, z0] = 1.0
+    depth[3 * 6 + 2, z0] = 1.0  # z_obs/σ_z, as it is
     return pixel, depth
 
 
 _PIXEL_MAP, _DEPTH_MAP = _jacobian_maps()
 
 
-def _gauss_newton(T_camera_world, Xh, row_map, features, inverse_sigma_z, depth_columns, iterations):
+def _gauss_newton(T_camera_world, Xh, row_map, features, depth_weights, depth_columns, iterations):
     """``iterations`` Gauss–Newton steps from ``T_camera_world``; the new pose, or None.
 
     ``Xh`` (4, N): homogeneous world points, one per column; ``row_map`` (21, 17) and ``features`` (17, N): the
     map from the points' features to their weighted Jacobian rows and residuals, and the features' buffer with
     the residuals' constant terms and the row of ones filled in (see :func:`_jacobian_maps`);
-    ``inverse_sigma_z`` (D,): 1/σ_z of the points ``depth_columns``. The rows come out of one product as a
+    ``depth_weights`` (D,): σ_px/σ_z of the points ``depth_columns``. The rows come out of one product as a
     (7, 3N) array whose Gram matrix is at once JᵀJ and Jᵀr: on a few dozen points the count of numpy calls, not
     the arithmetic, is the cost (and 4×4 arithmetic is cheaper in Python floats).
     """
@@ -1007,9 +1051,9 @@ def _gauss_newton(T_camera_world, Xh, row_map, features, inverse_sigma_z, depth_
             return None
         np.divide(X[:3], depth, features[10:13])  # a, b, 1/z
         if isinstance(depth_columns, slice):
-            np.multiply(depth, inverse_sigma_z, features[9])  # s = z / σ_z
+            np.multiply(depth, depth_weights, features[9])  # s
         else:
-            features[9, depth_columns] = depth[depth_columns] * inverse_sigma_z
+            features[9, depth_columns] = depth[depth_columns] * depth_weights
         np.multiply(features[10:13, None], features[None, 9:12], products)  # (a, b, 1/z) ⊗ (s, a, b)
         np.matmul(row_map, features, system)
         gram = cv2.mulTransposed(rows, False)
@@ -1031,7 +1075,14 @@ def _gauss_newton(T_camera_world, Xh, row_map, features, inverse_sigma_z, depth_
             break
     if not math.isfinite(r00 + r01 + r02 + r10 + r11 + r12 + r20 + r21 + r22 + x + y + z):
         return None
-    return np.array([r00, r01, r02, x, r10, r11, r12, y, r20, r21, r22, z, 0.0, 0.0, 0.0, 1.0]).reshape(4, 4)
+    both = np.array([
+        r00, r01, r02, x, r10, r11, r12, y, r20, r21, r22, z, 0.0, 0.0, 0.0, 1.0,
+        r00, r10, r20, -(r00 * x + r10 * y + r20 * z),
+        r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
+        r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
+        0.0, 0.0, 0.0, 1.0,
+    ]).reshape(2, 4, 4)
+    return both[0], both[1]  # T_camera_world and its inverse
 
 
 def _matrix_from_rotvec(x: float, y: float, z: float):
@@ -1045,6 +1096,22 @@ def _matrix_from_rotvec(x: float, y: float, z: float):
     return ((c + c1 * (x * x), c1 * (x * y) - s * z, c1 * (x * z) + s * y),
             (c1 * (x * y) + s * z, c + c1 * (y * y), c1 * (y * z) - s * x),
             (c1 * (x * z) - s * y, c1 * (y * z) + s * x, c + c1 * (z * z)))
+
+
+def _rotvec_from_matrix(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    """Rotation vector of a rotation matrix, by OpenCV's ``Rodrigues`` formula (it orthonormalises first, which
+    changes a rotation matrix by rounding only): below 1e-5 rad the angle is zero, as there; near 180° it is
+    OpenCV's own call."""
+    rx, ry, rz = r21 - r12, r02 - r20, r10 - r01
+    s = math.sqrt((rx * rx + ry * ry + rz * rz) * 0.25)
+    c = min(max((r00 + r11 + r22 - 1) * 0.5, -1.0), 1.0)
+    if s < 1e-5:
+        if c > 0:
+            return 0.0, 0.0, 0.0
+        R = np.array([r00, r01, r02, r10, r11, r12, r20, r21, r22]).reshape(3, 3)
+        return tuple(cv2.Rodrigues(R)[0].ravel().tolist())
+    scale = math.acos(c) / (2 * s)
+    return rx * scale, ry * scale, rz * scale
 
 
 _DBL_EPSILON = float(np.finfo(np.float64).eps)

@@ -17,7 +17,7 @@ import numpy as np
 
 from pupil_plugin.core.camera import check_points_3d
 
-__all__ = ["RigidFit", "NoRigidFit", "horn_absolute_orientation", "horn_fit", "horn_n_matrix"]
+__all__ = ["RigidFit", "NoRigidFit", "horn_absolute_orientation", "horn_fit", "horn_n_matrix", "rigid_transform_pair"]
 
 #: Smallest allowed ratio of the second to the first singular value of the centred points: below it the points are
 #: (numerically) on a line, and the rotation about that line is undetermined.
@@ -172,16 +172,24 @@ def horn_fit(points: np.ndarray, root_weights: np.ndarray) -> tuple[np.ndarray, 
     r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)
     r10, r11, r12 = 2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)
     r20, r21, r22 = 2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)
-    tx, ty, tz = ax - (r00 * bx + r01 * by + r02 * bz), ay - (r10 * bx + r11 * by + r12 * bz), \
-        az - (r20 * bx + r21 * by + r22 * bz)
-    both = np.array([
+    both = rigid_transform_pair(r00, r01, r02, r10, r11, r12, r20, r21, r22, ax - (r00 * bx + r01 * by + r02 * bz),
+                                ay - (r10 * bx + r11 * by + r12 * bz), az - (r20 * bx + r21 * by + r22 * bz))
+    return both[0], both[1], (qw, qx, qy, qz)
+
+
+def rigid_transform_pair(r00: float, r01: float, r02: float, r10: float, r11: float, r12: float, r20: float,
+                         r21: float, r22: float, tx: float, ty: float, tz: float) -> np.ndarray:
+    """A rigid transform from its rotation (row by row) and translation, and its inverse: (2, 4, 4) float64.
+
+    From Python floats into one array: on 4×4 transforms, numpy calls cost more than the arithmetic.
+    """
+    return np.array([
         r00, r01, r02, tx, r10, r11, r12, ty, r20, r21, r22, tz, 0.0, 0.0, 0.0, 1.0,
         r00, r10, r20, -(r00 * tx + r10 * ty + r20 * tz),
         r01, r11, r21, -(r01 * tx + r11 * ty + r21 * tz),
         r02, r12, r22, -(r02 * tx + r12 * ty + r22 * tz),
         0.0, 0.0, 0.0, 1.0,
     ]).reshape(2, 4, 4)
-    return both[0], both[1], (qw, qx, qy, qz)
 
 
 def _collinear(m00: float, m01: float, m02: float, m11: float, m12: float, m22: float) -> bool:

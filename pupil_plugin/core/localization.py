@@ -34,7 +34,7 @@ import numpy as np
 
 from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.depth_correction import DepthCorrection
-from pupil_plugin.core.horn import horn_fit
+from pupil_plugin.core.horn import horn_fit, rigid_transform_pair
 from pupil_plugin.core.marker_depth import MarkerCorners3D, MarkerDepthParams, marker_corners_3d
 from pupil_plugin.core.markers import MarkerDetections, TrackingMarkerDetector, TrackingParams
 from shared.geometry import (
@@ -602,7 +602,6 @@ class _Pinhole:
         # The Jacobian map of _gauss_newton: _PIXEL_MAP's u rows scaled by fx, v rows by fy, then _DEPTH_MAP.
         self.row_map = _PIXEL_MAP * np.array([self.fx, self.fy, 0.0] * 7)[:, None] + _DEPTH_MAP
         self.centre = np.array([self.cx, self.cy])
-        self.image_max_px = np.array(intrinsics.size, dtype=np.float64) - 1
         self.centre_column = self.centre[:, None]
         self._zero = np.zeros(3)
         coefficients = np.asarray(intrinsics.D, dtype=np.float64).ravel().tolist()
@@ -1075,13 +1074,7 @@ def _gauss_newton(T_camera_world, Xh, row_map, features, depth_weights, depth_co
             break
     if not math.isfinite(r00 + r01 + r02 + r10 + r11 + r12 + r20 + r21 + r22 + x + y + z):
         return None
-    both = np.array([
-        r00, r01, r02, x, r10, r11, r12, y, r20, r21, r22, z, 0.0, 0.0, 0.0, 1.0,
-        r00, r10, r20, -(r00 * x + r10 * y + r20 * z),
-        r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
-        r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
-        0.0, 0.0, 0.0, 1.0,
-    ]).reshape(2, 4, 4)
+    both = rigid_transform_pair(r00, r01, r02, r10, r11, r12, r20, r21, r22, x, y, z)
     return both[0], both[1]  # T_camera_world and its inverse
 
 
@@ -1142,14 +1135,9 @@ _QUARTERS = np.full(12, 0.25)
 
 def _inverse(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform built here (no validation: ``shared.geometry.invert_transform`` checks its
-    input, which costs more than the inversion; Python floats, as numpy's calls cost more on 4×4)."""
+    input, which costs more than the inversion)."""
     r00, r01, r02, x, r10, r11, r12, y, r20, r21, r22, z = T.ravel()[:12].tolist()
-    return np.array([
-        r00, r10, r20, -(r00 * x + r10 * y + r20 * z),
-        r01, r11, r21, -(r01 * x + r11 * y + r21 * z),
-        r02, r12, r22, -(r02 * x + r12 * y + r22 * z),
-        0.0, 0.0, 0.0, 1.0,
-    ]).reshape(4, 4)
+    return rigid_transform_pair(r00, r01, r02, r10, r11, r12, r20, r21, r22, x, y, z)[1]
 
 
 def _to_camera_from(T_camera_world: np.ndarray, points_world: np.ndarray) -> np.ndarray:

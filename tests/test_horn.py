@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pupil_plugin.core.horn import NoRigidFit, RigidFit, horn_absolute_orientation, horn_n_matrix
+from pupil_plugin.core.horn import (
+    NoRigidFit,
+    RigidFit,
+    horn_absolute_orientation,
+    horn_fit,
+    horn_n_matrix,
+    rigid_transform_pair,
+)
 from shared.geometry import check_transform, matrix_from_quat, rotation_angle_between
 
 
@@ -140,3 +147,68 @@ def test_degenerate_inputs_give_a_reason(points_a, points_b, weights, reason):
 def test_bad_shapes_raise(points_a, points_b, weights):
     with pytest.raises(ValueError):
         horn_absolute_orientation(points_a, points_b, weights=weights)
+
+
+# --- the fast path localisation uses ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_horn_fit_matches_the_svd_oracle_and_returns_the_inverse(seed):
+    rng = np.random.default_rng(200 + seed)
+    n = int(rng.integers(4, 40))
+    _, _, points_a, points_b = random_case(rng, n, noise_m=0.02)
+    weights = rng.uniform(0.1, 3.0, n)
+    points = np.concatenate((points_a, np.ones((n, 1)), points_b), axis=1)
+    T_a_b, T_b_a, q = horn_fit(points, np.sqrt(weights))
+    R_ref, t_ref = kabsch(points_a, points_b, weights)
+    assert rotation_angle_between(T_a_b[:3, :3], R_ref) < 1e-9
+    np.testing.assert_allclose(T_a_b[:3, 3], t_ref, atol=1e-9)
+    np.testing.assert_allclose(T_b_a @ T_a_b, np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(matrix_from_quat(np.array(q)), T_a_b[:3, :3], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("points_a", "points_b", "reason"),
+    [
+        (np.array([[0.0, 0, 0], [1, 1, 1], [2, 2, 2], [3, 3, 3]]), np.eye(4, 3), "points_a are collinear"),
+        (np.eye(4, 3), np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [5, 0, 0]]), "points_b are collinear"),
+        (np.eye(4, 3), np.eye(4, 3), None),
+        # nearly collinear, but by far more than the threshold: the minors test must not call it collinear
+        (np.array([[0.0, 0, 0], [1, 0, 0], [2, 1e-4, 0], [3, 0, 0]]), np.eye(4, 3), None),
+    ],
+)
+def test_horn_fit_collinearity_agrees_with_the_eigenvalue_test(points_a, points_b, reason):
+    points = np.concatenate((points_a, np.ones((4, 1)), points_b), axis=1)
+    fit = horn_fit(points, np.ones(4))
+    if reason is None:
+        assert not isinstance(fit, NoRigidFit)
+    else:
+        assert isinstance(fit, NoRigidFit) and reason in fit.reason
+
+
+def test_horn_fit_reports_non_finite_points_whatever_their_weight():
+    points = np.concatenate((np.eye(4, 3), np.ones((4, 1)), np.eye(4, 3)), axis=1)
+    points[2, 5] = np.nan
+    for root_weights in (np.ones(4), np.array([1.0, 1, 0, 1])):
+        fit = horn_fit(points, root_weights)
+        assert isinstance(fit, NoRigidFit) and "non-finite" in fit.reason
+
+
+def test_points_far_from_the_origin_keep_their_precision():
+    rng = np.random.default_rng(7)
+    R, t, points_a, points_b = random_case(rng, 12)
+    offset = np.array([4e5, -2e6, 3e3])  # e.g. map coordinates in metres
+    fit = horn_absolute_orientation(points_a + offset, points_b + offset)
+    assert rotation_angle_between(fit.T_a_b[:3, :3], R) < 1e-9
+    np.testing.assert_allclose(fit.T_a_b[:3, 3], t + offset - R @ offset, atol=1e-6)
+
+
+def test_rigid_transform_pair_is_a_transform_and_its_inverse():
+    rng = np.random.default_rng(8)
+    R, t, _, _ = random_case(rng, 3)
+    both = rigid_transform_pair(*R.ravel().tolist(), *t.tolist())
+    assert both.shape == (2, 4, 4)
+    np.testing.assert_array_equal(both[0][:3, :3], R)
+    np.testing.assert_array_equal(both[0][:3, 3], t)
+    np.testing.assert_allclose(both[1] @ both[0], np.eye(4), atol=1e-12)
+    np.testing.assert_array_equal(both[:, 3], [[0, 0, 0, 1], [0, 0, 0, 1]])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -12,6 +13,9 @@ from pupil_plugin.core.localization import (
     LocalizerParams,
     MarkerMap,
     NoEstimate,
+    _matrix_from_rotvec,
+    _Pinhole,
+    _rotvec_from_matrix,
 )
 from pupil_plugin.core.markers import detect_markers, make_aruco_detector
 from pupil_plugin.core.workspace import default_workspace_path, load_workspace
@@ -256,3 +260,44 @@ def test_smoothing_reduces_jitter_and_restarts_on_a_jump(renderer):
     # 30 cm away: not smoothed towards the old pose.
     assert not smooth[8].smoothed
     assert errors(smooth[8], moved)[0] < 0.005
+
+
+# --- the per-frame arithmetic against OpenCV ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("D", [CAMERA.color.D, np.zeros(5), [0.1, -0.2, 0.001, 0.002],
+                               [0.1, -0.2, 0.0, 0.0, 0.05, 0.01, 0.0, 0.0]])
+def test_projection_matches_opencv(D):
+    intrinsics = CameraIntrinsics(INTRINSICS.width, INTRINSICS.height, INTRINSICS.K, np.asarray(D, float))
+    rng = np.random.default_rng(12)
+    points = np.column_stack([rng.uniform(-1, 1, (200, 2)), rng.uniform(0.3, 4.0, 200)])
+    pixels = _Pinhole(intrinsics).project(np.ascontiguousarray(points.T))
+    np.testing.assert_allclose(pixels, intrinsics.project(points), rtol=0, atol=1e-9)
+
+
+def test_rotation_vectors_match_opencv():
+    rng = np.random.default_rng(13)
+    for angle in (0.0, 1e-9, 2e-5, 1e-3, 0.5, 2.0, 3.1):
+        axis = rng.normal(size=3)
+        rotvec = axis / np.linalg.norm(axis) * angle
+        R = np.array(_matrix_from_rotvec(*rotvec.tolist()))
+        np.testing.assert_allclose(R, cv2.Rodrigues(rotvec)[0], rtol=0, atol=1e-15)
+        # OpenCV's own threshold: rotations under 1e-5 rad are none
+        np.testing.assert_allclose(_rotvec_from_matrix(*R.ravel().tolist()), cv2.Rodrigues(R)[0].ravel(), atol=1e-9)
+
+
+def test_expected_markers_are_the_map_projected_at_the_predicted_pose(frames):
+    localizer = HeadsetLocalizer(WORKSPACE, INTRINSICS)
+    for i, frame in enumerate(frames[:3]):
+        assert localizer.update(frame.bgr, frame.depth_m, i / 30)
+    T_camera_world, position = localizer._predicted_pose(3 / 30)
+    np.testing.assert_allclose(position, np.linalg.inv(T_camera_world)[:3, 3], atol=1e-12)
+    ids, pixels, normals = localizer._expected_markers((T_camera_world, position))
+    corners = localizer.marker_map.corners_world_m @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]
+    truth = {int(i): INTRINSICS.project(c) for i, c in zip(localizer.marker_map.ids, corners)
+             if np.all(c[:, 2] > 0.1)}
+    truth = {i: px for i, px in truth.items() if np.all((px >= 0) & (px <= (1279, 719)))}
+    assert set(ids.tolist()) <= set(truth) and len(ids) >= 12
+    for marker_id, marker_pixels in zip(ids.tolist(), pixels):
+        np.testing.assert_allclose(marker_pixels, truth[marker_id], atol=1e-9)
+    np.testing.assert_allclose(normals, localizer.marker_map.normals_world @ T_camera_world[:3, :3].T, atol=1e-15)

@@ -617,7 +617,7 @@ class _Pinhole:
         if self.distorted:
             if self._radial_tangential is None:  # OpenCV's rational, prism or tilt terms
                 return cv2.projectPoints(np.ascontiguousarray(points_camera_m.T), self._zero, self._zero, self.K,
-                                         self.D).reshape(-1, 2)
+                                         self.D)[0].reshape(-1, 2)
             k1, k2, k3, tangential, tangential_r2 = self._radial_tangential
             # x' = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2x²), y' likewise, as
             # (x, y) (radial + 2 p2 x + 2 p1 y) + r² (p2, p1): a few calls for every point at once.

@@ -50,14 +50,19 @@ def test_exact_points_recover_the_transform(seed):
     assert fit.quat_wxyz[0] >= 0
 
 
-@pytest.mark.parametrize("seed", range(20))
-def test_noisy_weighted_points_match_the_svd_oracle(seed):
+def noisy_weighted_case(seed):
+    """Noisy points with random weights, and the SVD oracle's fit to them."""
     rng = np.random.default_rng(100 + seed)
     n = int(rng.integers(4, 60))
     _, _, points_a, points_b = random_case(rng, n, noise_m=0.05)
     weights = rng.uniform(0.1, 3.0, n)
+    return points_a, points_b, weights, *kabsch(points_a, points_b, weights)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_noisy_weighted_points_match_the_svd_oracle(seed):
+    points_a, points_b, weights, R_ref, t_ref = noisy_weighted_case(seed)
     fit = horn_absolute_orientation(points_a, points_b, weights=weights)
-    R_ref, t_ref = kabsch(points_a, points_b, weights)
     assert rotation_angle_between(fit.T_a_b[:3, :3], R_ref) < 1e-8
     np.testing.assert_allclose(fit.T_a_b[:3, 3], t_ref, atol=1e-8)
     residuals = np.linalg.norm(points_a - (points_b @ R_ref.T + t_ref), axis=1)
@@ -154,13 +159,9 @@ def test_bad_shapes_raise(points_a, points_b, weights):
 
 @pytest.mark.parametrize("seed", range(10))
 def test_horn_fit_matches_the_svd_oracle_and_returns_the_inverse(seed):
-    rng = np.random.default_rng(200 + seed)
-    n = int(rng.integers(4, 40))
-    _, _, points_a, points_b = random_case(rng, n, noise_m=0.02)
-    weights = rng.uniform(0.1, 3.0, n)
-    points = np.concatenate((points_a, np.ones((n, 1)), points_b), axis=1)
+    points_a, points_b, weights, R_ref, t_ref = noisy_weighted_case(seed)
+    points = np.concatenate((points_a, np.ones((len(points_a), 1)), points_b), axis=1)
     T_a_b, T_b_a, q = horn_fit(points, np.sqrt(weights))
-    R_ref, t_ref = kabsch(points_a, points_b, weights)
     assert rotation_angle_between(T_a_b[:3, :3], R_ref) < 1e-9
     np.testing.assert_allclose(T_a_b[:3, 3], t_ref, atol=1e-9)
     np.testing.assert_allclose(T_b_a @ T_a_b, np.eye(4), atol=1e-12)

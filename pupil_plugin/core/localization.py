@@ -319,7 +319,8 @@ class HeadsetLocalizer:
         self._size = intrinsics.size
         corners = marker_map.corners_world_m
         self._corners_world_h = np.concatenate((corners, np.ones((*corners.shape[:2], 1))), axis=2)
-        self._corners_world_columns = self._corners_world_h.reshape(-1, 4).T.copy()  # (4, 4N)
+        normals_h = np.concatenate((marker_map.normals_world, np.zeros((len(corners), 1))), axis=1)
+        self._corners_normals_world = np.concatenate((self._corners_world_h.reshape(-1, 4), normals_h)).T.copy()
         self._corner_columns = np.arange(4 * len(corners)).reshape(-1, 4)  # each marker's columns there
         # Each map marker's normal n (out of its face) and n · c for its centre c, world frame: facing tests in
         # Python floats, cheaper than numpy calls for a few dozen markers.
@@ -533,8 +534,10 @@ class HeadsetLocalizer:
         T_camera_world, position = pose
         if not self._facing:  # an empty map
             return np.zeros(0, np.int64), np.zeros((0, 4, 2)), np.zeros((0, 3))
-        corners = T_camera_world[:3] @ self._corners_world_columns  # (3, 4N), one corner per column
-        normals = self.marker_map.normals_world @ T_camera_world[:3, :3].T  # out of the face, camera frame
+        # One product: every corner (homogeneous), then every normal (a direction: 0 for its fourth coordinate).
+        columns = T_camera_world[:3] @ self._corners_normals_world
+        corners = columns[:, :-len(self._facing)]  # (3, 4N)
+        normals = columns[:, -len(self._facing):].T  # (N, 3), out of the face, camera frame
         # Markers seen from behind, or behind the camera, cannot be detected: do not look for them. Facing the
         # camera: n · (c − t) < 0 for the normal n (out of the face), centre c and camera position t.
         x, y, z = position
@@ -606,30 +609,40 @@ class _Pinhole:
         self._zero = np.zeros(3)
         coefficients = np.asarray(intrinsics.D, dtype=np.float64).ravel().tolist()
         self._radial_tangential = None
+        p1 = p2 = 0.0
         if len(coefficients) in (4, 5):
             k1, k2, p1, p2, k3 = (coefficients + [0.0])[:5]
-            self._radial_tangential = (k1, k2, k3, np.array([2 * p2, 2 * p1]), np.array([[p2], [p1]]))
+            self._radial_tangential = (k1, k2, k3, np.array([2 * p2, 2 * p1]))
+        # (x', y', r², 1) → (u, v)
+        self._affine = np.array([[self.fx, 0.0], [0.0, self.fy], [self.fx * p2, self.fy * p1], [self.cx, self.cy]])
 
     def project(self, points_camera_m: np.ndarray) -> np.ndarray:
         """Distorted pixels (N, 2) of camera-frame points (3, N), one per column, with z > 1e-9 (as
         ``CameraIntrinsics.project``: OpenCV's model, to rounding)."""
-        xy = points_camera_m[:2] / points_camera_m[2]
-        if self.distorted:
-            if self._radial_tangential is None:  # OpenCV's rational, prism or tilt terms
-                return cv2.projectPoints(np.ascontiguousarray(points_camera_m.T), self._zero, self._zero, self.K,
-                                         self.D)[0].reshape(-1, 2)
-            k1, k2, k3, tangential, tangential_r2 = self._radial_tangential
-            # x' = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2x²), y' likewise, as
-            # (x, y) (radial + 2 p2 x + 2 p1 y) + r² (p2, p1): a few calls for every point at once.
-            squares = xy * xy
-            r2 = squares[0] + squares[1]
-            factor = ((k3 * r2 + k2) * r2 + k1) * r2 + 1.0
-            factor += tangential @ xy
-            xy *= factor
-            xy += tangential_r2 * r2
-        xy *= self.focal_column
-        xy += self.centre_column
-        return xy.T.copy()
+        if self.distorted and self._radial_tangential is None:  # OpenCV's rational, prism or tilt terms
+            return cv2.projectPoints(np.ascontiguousarray(points_camera_m.T), self._zero, self._zero, self.K,
+                                     self.D)[0].reshape(-1, 2)
+        # Rows x', y', r², 1, then pixels = their transpose times a 4×2 matrix: fx x' + fx p2 r² + cx, and for v.
+        basis = np.empty((4, points_camera_m.shape[1]))
+        basis[3] = 1.0
+        xy = np.divide(points_camera_m[:2], points_camera_m[2], basis[:2])
+        if not self.distorted:
+            basis[2] = 0.0
+            return basis.T @ self._affine
+        k1, k2, k3, tangential = self._radial_tangential
+        # x' = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2x²), y' likewise, as
+        # (x, y) (radial + 2 p2 x + 2 p1 y) + r² (p2, p1): a few calls for every point at once.
+        squares = xy * xy
+        r2 = np.add(squares[0], squares[1], basis[2])
+        factor = r2 * k3
+        factor += k2
+        factor *= r2
+        factor += k1
+        factor *= r2
+        factor += 1.0
+        factor += tangential @ xy
+        xy *= factor
+        return basis.T @ self._affine
 
     def undistorted_px(self, points_camera_m: np.ndarray) -> np.ndarray:
         """Ideal-pinhole pixels (..., 2) of camera-frame points (..., 3); non-finite behind z = 0."""

@@ -276,6 +276,7 @@ class _Pose:
     T_camera_world: np.ndarray | None = None  # the inverse, where the estimator had it
 
     def camera_world(self) -> np.ndarray:
+        """``T_camera_world``, inverted once if the estimator did not have it."""
         if self.T_camera_world is None:
             self.T_camera_world = _inverse(self.T_world_camera)
         return self.T_camera_world
@@ -605,7 +606,6 @@ class _Pinhole:
         # The Jacobian map of _gauss_newton: _PIXEL_MAP's u rows scaled by fx, v rows by fy, then _DEPTH_MAP.
         self.row_map = _PIXEL_MAP * np.array([self.fx, self.fy, 0.0] * 7)[:, None] + _DEPTH_MAP
         self.centre = np.array([self.cx, self.cy])
-        self.centre_column = self.centre[:, None]
         self._zero = np.zeros(3)
         coefficients = np.asarray(intrinsics.D, dtype=np.float64).ravel().tolist()
         self._radial_tangential = None
@@ -1011,10 +1011,10 @@ def _jacobian_maps():
     """Linear maps that give Gauss–Newton's Jacobian rows and residuals from one product per iteration.
 
     Per point, 17 features: the 9 products of (a, b, 1/z) with (s, a, b); s, a, b, 1/z; (u − cx)/fx,
-    (v − cy)/fy, z_obs σ_px/σ_z; 1 — with a = x/z, b = y/z (camera frame), s = z σ_px/σ_z (0 without depth). The map
-    (21, 17), ``_PIXEL_MAP`` with its u rows scaled by fx and v rows by fy plus ``_DEPTH_MAP``, takes them to the
-    point's rows of u, v and z, ordered (column, u / v / z) for the columns (δθ, δt, residual), the residual being
-    observed − projected, each row times σ_px (which leaves the Gauss–Newton step as it is):
+    (v − cy)/fy, z_obs σ_px/σ_z; 1 — with a = x/z, b = y/z (camera frame), s = z σ_px/σ_z (0 without depth).
+    The map (21, 17), ``_PIXEL_MAP`` with its u rows scaled by fx and v rows by fy plus ``_DEPTH_MAP``, takes them
+    to the point's rows of u, v and z, ordered (column, u / v / z) for the columns (δθ, δt, residual), the
+    residual being observed − projected, each row times σ_px (which leaves the Gauss–Newton step as it is):
 
     u: fx (−ab, 1 + a², −b, 1/z, 0, −a/z | (u − cx)/fx − a);
     v: fy (−(1 + b²), ab, a, 0, 1/z, −b/z | (v − cy)/fy − b);
@@ -1032,7 +1032,7 @@ def _jacobian_maps():
         for column, terms in enumerate(columns):
             for feature, sign in terms:
                 (depth if kind == 2 else pixel)[3 * column + kind, feature] = sign
-    depth[3 * 6 + 2, z0] = 1.0  # z_obs/σ_z, as it is
+    depth[3 * 6 + 2, z0] = 1.0  # z_obs σ_px/σ_z, as it is
     return pixel, depth
 
 

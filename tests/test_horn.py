@@ -213,3 +213,8 @@ def test_rigid_transform_pair_is_a_transform_and_its_inverse():
     np.testing.assert_array_equal(both[0][:3, 3], t)
     np.testing.assert_allclose(both[1] @ both[0], np.eye(4), atol=1e-12)
     np.testing.assert_array_equal(both[:, 3], [[0, 0, 0, 1], [0, 0, 0, 1]])
+
+
+def test_n_matrix_needs_a_3x3_cross_covariance():
+    with pytest.raises(ValueError, match="3, 3"):
+        horn_n_matrix(np.eye(4))

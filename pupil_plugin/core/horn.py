@@ -65,7 +65,10 @@ def horn_n_matrix(S) -> np.ndarray:
     ``qᵀ N q`` equals ``Σ wᵢ a'_i · (q b'_i q*)`` for a unit quaternion ``q = (w, x, y, z)``, so its maximiser
     is the best rotation.
     """
-    return _n_matrix(*np.asarray(S, dtype=np.float64).ravel().tolist())
+    S = np.asarray(S, dtype=np.float64)
+    if S.shape != (3, 3):
+        raise ValueError(f"S must have shape (3, 3), got {S.shape}")
+    return _n_matrix(*S.ravel().tolist())
 
 
 def _n_matrix(sxx, sxy, sxz, syx, syy, syz, szx, szy, szz) -> np.ndarray:

@@ -368,3 +368,15 @@ def test_to_gray_accepts_common_layouts_and_refuses_others():
     for bad in (gray.astype(np.float32), np.zeros((3, 4, 2), np.uint8), np.zeros(4, np.uint8)):
         with pytest.raises(ValueError):
             to_gray(bad)
+
+
+def test_sampling_more_points_than_remap_takes_in_one_row():
+    from pupil_plugin.core.markers import sample_gray
+    """cv2.remap refuses a row of SHRT_MAX samples (a large marker seen obliquely asked for that many)."""
+    rng = np.random.default_rng(11)
+    image = rng.integers(0, 256, (300, 400, 3), dtype=np.uint8)
+    xy = rng.uniform(-5, 405, (40000, 2))
+    many = sample_gray(image, xy)
+    few = np.concatenate([sample_gray(image, chunk) for chunk in np.array_split(xy, 8)])
+    np.testing.assert_array_equal(many, few)
+    assert many.shape == (40000,)

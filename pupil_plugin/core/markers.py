@@ -281,13 +281,23 @@ def sample_gray(image: np.ndarray, xy, *, border: int = cv2.BORDER_CONSTANT) -> 
     return values.astype(np.float64).reshape(xy.shape[:-1])
 
 
+#: cv2.remap refuses maps of SHRT_MAX columns or more (error -215): longer sample rows are folded into several rows.
+_MAX_REMAP_COLS = 16384
+
+
 def _samples(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, border: int) -> np.ndarray:
     """Bilinear grey levels (P,) uint8 at the points of the (1, P) float32 maps."""
+    count = map_x.size
+    if count > _MAX_REMAP_COLS:  # each output pixel depends on its own map entry only: the layout changes nothing
+        rows = -(-count // _MAX_REMAP_COLS)
+        pad = np.full(rows * _MAX_REMAP_COLS - count, -1.0, np.float32)  # outside the image: sampled, then dropped
+        map_x = np.concatenate([map_x.reshape(-1), pad]).reshape(rows, _MAX_REMAP_COLS)
+        map_y = np.concatenate([map_y.reshape(-1), pad]).reshape(rows, _MAX_REMAP_COLS)
     values = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=border, borderValue=0)
-    if values.ndim == 3:  # (1, P, C): the samples as a one-row image
+    if values.ndim == 3:  # (rows, P, C): the samples as an image
         code = _GRAY_FROM.get(values.shape[2])
         values = to_gray(values) if code is None else cv2.cvtColor(values, code)
-    return values.reshape(-1)
+    return values.reshape(-1)[:count]
 
 
 def _fit_lines(xy: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from benchmarks.bench_localization import _frames
-from benchmarks.timing import Timing
+from benchmarks.timing import Timing, add_scene_arguments, scene_from_arguments
 from pupil_plugin.core import localization
 from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.depth_correction import DepthCorrection
@@ -213,13 +213,10 @@ def measure(resolution=(1920, 1080), n: int = 120, *, head: str = "sway", image_
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=120)
-    parser.add_argument("--head", choices=("sway", "look"), default="sway")
-    parser.add_argument("--noise", type=float, default=6.0, help="image noise, grey levels")
-    parser.add_argument("--resolution", default="1920x1080", help="WxH")
+    add_scene_arguments(parser, noise_default=6.0)
     args = parser.parse_args(argv)
-    width, height = (int(v) for v in args.resolution.lower().split("x"))
-    row = measure((width, height), args.frames, head=args.head, image_noise_std=args.noise)
+    resolution, scene = scene_from_arguments(args)
+    row = measure(resolution, args.frames, **scene)
     print(f"{row['resolution']} {row['head']}, image noise {row['image_noise_std']:g}, {row['calls']} calls of "
           f"{row['markers_per_call_median']:g} markers (median):")
     for key in ("ours", "naive"):

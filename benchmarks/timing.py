@@ -46,3 +46,19 @@ def compare(ours: Timing, baseline: Timing) -> dict:
     print(f"  {baseline.name:<34} median {baseline.median_ms:9.3f} ms   p95 {baseline.p95_ms:9.3f} ms")
     print(f"  speed-up (baseline / ours, medians): {ratio:.1f}x")
     return {"ours": ours.as_dict(), "baseline": baseline.as_dict(), "speedup": ratio}
+
+
+def add_scene_arguments(parser, *, noise_default: float) -> None:
+    """The simulated localisation scene's options (``--frames --head --noise --resolution``) shared by the
+    localisation stage benchmarks; read them back with :func:`scene_from_arguments`."""
+    parser.add_argument("--frames", type=int, default=120)
+    parser.add_argument("--head", choices=("sway", "look"), default="sway")
+    parser.add_argument("--noise", type=float, default=noise_default, help="image noise, grey levels")
+    parser.add_argument("--resolution", default="1920x1080", help="WxH")
+
+
+def scene_from_arguments(args) -> tuple[tuple[int, int], dict]:
+    """``(resolution, keyword arguments of measure())`` from :func:`add_scene_arguments`' options."""
+    width, height = (int(v) for v in args.resolution.lower().split("x"))
+    return (width, height), {"head": args.head, "image_noise_std": args.noise}
+

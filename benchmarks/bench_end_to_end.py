@@ -208,7 +208,7 @@ def _first_world_frames(events, n: int):
 def warm_up(rec: Path, config: PipelineConfig, world_frames: int = 10) -> None:
     """A throwaway pipeline over the first frames: the first frame's one-off costs (OpenCV's detector set-up, the
     per-pixel ray maps cached per camera, a full-frame search) would otherwise make the paced run start ~1 s behind."""
-    inputs = open_inputs(rec, openness="video", prefetch=False)
+    inputs = open_inputs(rec, openness="video", decoding="inline")
     try:
         feed(Pipeline(config, tracker_id=TRACKER_ID), _first_world_frames(inputs.events(), world_frames),
              on_output=lambda t, out: None)
@@ -220,7 +220,7 @@ def run_paced(rec: Path, config: PipelineConfig, link: TrackerLink) -> tuple[lis
     """Feed the recording in real time, publish each goal at once; per-command timings and the pacing lag."""
     warm_up(rec, config)
     info = PupilRecording(rec).info
-    inputs = open_inputs(rec, openness="video", prefetch=True)
+    inputs = open_inputs(rec, openness="video", decoding="threads")
     t_first = info.start_time_synced_s
     wall0 = time.time() + 1.0  # a second of read-ahead before the first sample is due
     unix_minus_pupil_s = wall0 - t_first
@@ -335,7 +335,7 @@ def measure_memory(rec: Path, config: PipelineConfig) -> dict:
 
     rss_start_mb, _ = _rss_mb()
     tracemalloc.start()
-    inputs = open_inputs(rec, openness="video", prefetch=False)
+    inputs = open_inputs(rec, openness="video", decoding="inline")
     info = inputs.recording.info
     pipeline = Pipeline(config, tracker_id=TRACKER_ID, unix_minus_pupil_s=info.unix_minus_pupil_s)
     counts = {"world_frames": 0, "goals": 0}

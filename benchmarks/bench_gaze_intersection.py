@@ -139,7 +139,7 @@ def _first_frames(events, frames: int):
 def recording_calls(recording: Path, frames: int) -> dict:
     """Time every call the pipeline makes over the first ``frames`` world frames of ``recording``."""
     config = ReplayConfig.defaults()
-    inputs = open_inputs(recording, prefetch=False, openness_params=config.pipeline.profile.openness)
+    inputs = open_inputs(recording, decoding="inline", openness_params=config.pipeline.profile.openness)
     pipeline = pipeline_module.Pipeline(config.pipeline, tracker_id="bench",
                                         unix_minus_pupil_s=inputs.recording.info.unix_minus_pupil_s)
     timer = _CallTimer()

@@ -1,13 +1,15 @@
 """Speed of ``gaze-robot replay`` on the 60 s pick-and-place recording (1280×720 colour + aligned depth at 30 FPS,
 192×192 eye video at 120 Hz): the real-time factor (issue 9 asks for ≥ 5×) and where the time goes.
 
-1. Ours: ``run_replay`` as the CLI runs it — video, depth and eye video decoded on background threads a few frames
-   ahead, the pipeline on the main thread. Naive baseline, same run: the same replay with every decode inline on one
-   thread (``prefetch=False``), which is what one writes first. Both are reported as wall time per world frame
-   (median and p95: one world frame plus the four eye frames and gaze samples before it; the 5× target is
-   6.7 ms per 30 FPS frame) and as the real-time factor.
-2. Where the time goes: the per-stage table of ours (each stage timed on its own thread, so stages overlap), and a
-   cProfile of the baseline (one thread, so every call is seen) summed per pipeline stage.
+1. Ours: ``run_replay`` as the CLI runs it — video, depth and eye video decoded in a child process a few frames
+   ahead (frames through shared memory), the pipeline in this one. Beside it, the same replay with the decoding on
+   background threads of this process (``decoding="threads"``, what the replay did before; their GIL is the
+   pipeline's), and the naive baseline: every decode inline on one thread (``decoding="inline"``), which is what one
+   writes first. All are reported as wall time per world frame (median and p95: one world frame plus the four eye
+   frames and gaze samples before it; the 5× target is 6.7 ms per 30 FPS frame) and as the real-time factor.
+2. Where the time goes: the per-stage table of ours (each stage timed where it runs, so stages overlap; "waiting for
+   decoded frames" is the pipeline waiting on the child), and a cProfile of the baseline (one thread, so every call
+   is seen) summed per pipeline stage.
 
 Run: ``python -m benchmarks.bench_replay [--recording DIR] [--duration 60] [--no-profile]``. Without ``--recording``
 the recording is simulated first (``gaze-robot simulate --scenario pick-and-place``, about 1–2 min, not timed). Other
@@ -57,12 +59,12 @@ def _simulate(out_dir: Path, duration_s: float) -> Path:
     return rec
 
 
-def _replay(rec: Path, *, prefetch: bool, profile: cProfile.Profile | None = None):
+def _replay(rec: Path, *, decoding: str, profile: cProfile.Profile | None = None):
     frame_times: list[float] = []
     config = ReplayConfig.defaults()
     if profile is not None:
         profile.enable()
-    result = run_replay(rec, config, prefetch=prefetch, progress=lambda _done, _total: frame_times.append(
+    result = run_replay(rec, config, decoding=decoding, progress=lambda _done, _total: frame_times.append(
         time.perf_counter()))
     if profile is not None:
         profile.disable()
@@ -95,25 +97,30 @@ def main(argv: list[str] | None = None) -> dict:
 
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
         rec = args.recording or _simulate(Path(tmp), args.duration)
-        ours, ours_frames = _replay(rec, prefetch=True)
+        ours, ours_frames = _replay(rec, decoding="process")
+        threads, threads_frames = _replay(rec, decoding="threads")
         profile = None if args.no_profile else cProfile.Profile()
-        naive, naive_frames = _replay(rec, prefetch=False, profile=profile)
+        naive, naive_frames = _replay(rec, decoding="inline", profile=profile)
 
-    if ours.goals != naive.goals:
-        raise RuntimeError("prefetching changed the goals: a bug in the replay, not a measurement")
+    if not ours.goals == threads.goals == naive.goals:
+        raise RuntimeError("where the decoding ran changed the goals: a bug in the replay, not a measurement")
     print(f"\nreplay of {rec.name}: {ours.duration_s:.1f} s, {ours.world_frames} world frames, "
           f"{ours.gaze_samples} gaze samples, {len(ours.openness)} eye frames; {len(ours.goals)} goals")
     print("wall time per world frame (the 5x target is 6.7 ms at 30 FPS):")
-    comparison = compare(_timing("ours (decoding on threads)", ours_frames),
+    comparison = compare(_timing(f"ours (decoding: {ours.decoding})", ours_frames),
                          _timing("naive (one thread)", naive_frames))
-    print(f"  real-time factor: ours {ours.realtime_factor:.2f}x ({ours.wall_s:.1f} s), naive "
-          f"{naive.realtime_factor:.2f}x ({naive.wall_s:.1f} s)  [issue 9 target: >= 5x]")
-    print("\nours, per stage (each on its own thread; stages overlap):")
+    threads_timing = _timing("decoding on threads", threads_frames)
+    print(f"  {threads_timing.name}: median {threads_timing.median_ms:.2f} ms, p95 {threads_timing.p95_ms:.2f} ms")
+    print(f"  real-time factor: ours {ours.realtime_factor:.2f}x ({ours.wall_s:.1f} s), threads "
+          f"{threads.realtime_factor:.2f}x ({threads.wall_s:.1f} s), naive {naive.realtime_factor:.2f}x "
+          f"({naive.wall_s:.1f} s)  [issue 9 target: >= 5x]")
+    print("\nours, per stage (each where it runs, so stages overlap):")
     for stage, t in sorted(ours.timings.items(), key=lambda kv: -kv[1]["seconds"]):
         print(f"  {stage:<28} {t['seconds']:7.1f} s  {t['items']:6d} items  median {t['median_ms']:7.2f} ms  "
               f"p95 {t['p95_ms']:7.2f} ms")
     out = {"recording": str(rec), "duration_s": ours.duration_s, "world_frames": ours.world_frames,
-           "realtime_factor_ours": ours.realtime_factor, "realtime_factor_naive": naive.realtime_factor,
+           "decoding_ours": ours.decoding, "realtime_factor_ours": ours.realtime_factor,
+           "realtime_factor_threads": threads.realtime_factor, "realtime_factor_naive": naive.realtime_factor,
            "per_frame": comparison, "stages_ours": ours.timings}
     if profile is not None:
         rows = _profile_table(profile, naive.world_frames)

@@ -11,8 +11,10 @@ The recording's parts become the pipeline's three inputs, merged into one time-o
   the eye videos with the 2D pupil centres of ``pupil.pldata`` (``openness_from_eye_frames``).
 
 They are pushed in time order and ``process()`` runs after every world frame — exactly the batches a Capture
-plugin makes — so the goals equal the plugin's for the same data. Decoding (video, depth PNGs, eye video) runs on
-background threads: PyAV and OpenCV release the GIL while decoding, so it overlaps with the pipeline on a second core.
+plugin makes — so the goals equal the plugin's for the same data. Decoding (video, depth PNGs, eye video) runs in a
+child process (:mod:`pupil_plugin.replay_decoder`, frames through shared memory), so it overlaps with the pipeline on
+another core without competing for its GIL; ``decoding="threads"`` decodes on background threads instead, and
+``"inline"`` on the caller's thread. The result is the same either way.
 
 What a recording lacks or has damaged is said in ``ReplayResult.notes``, naming the file and what could not run
 because of it; everything that can run still runs. ``write_outputs`` writes what the pipeline produced as Pupil
@@ -28,6 +30,7 @@ from __future__ import annotations
 import csv
 import heapq
 import json
+import logging
 import math
 import queue
 import sys
@@ -45,6 +48,7 @@ from pupil_plugin.core.eye_openness import OpennessParams, OpennessSample
 from pupil_plugin.core.pipeline import Pipeline, PipelineOutput, WorldFrame
 from pupil_plugin.recording import DecodeError, PldataWriter, PupilRecording, RecordingError
 from pupil_plugin.replay_config import ReplayConfig
+from pupil_plugin.replay_decoder import DecodeProcess, DecodeSpec
 from shared.messages import EyeStatus, GoalPose, HeadsetPose
 
 __all__ = [
@@ -55,7 +59,9 @@ __all__ = [
     "StageTimes",
     "ReplayResult",
     "ReplayInputs",
+    "DECODING",
     "open_inputs",
+    "open_for_decoding",
     "run_replay",
     "feed",
     "goal_t_pupil_s",
@@ -75,11 +81,14 @@ OUTPUT_STREAMS = {
     RECORDED_OPENNESS_STREAM: f"{RECORDED_OPENNESS_STREAM}.",
 }
 WORLD, OPENNESS, GAZE = 0, 1, 2  # the pipeline's own tie-break order at equal timestamps
+#: Where decoding runs: a child process, background threads, or the caller's thread.
+DECODING = ("process", "threads", "inline")
 _PREFETCH_FRAMES = 6
-#: While the decoding threads run: the pipeline thread is Python-heavy and keeps the GIL for up to the interpreter's
+#: While decoding threads run: the pipeline thread is Python-heavy and keeps the GIL for up to the interpreter's
 #: switch interval (5 ms) whenever a decoder, back from C, wants it for a few lines of Python; 1 ms measured 4.4× →
 #: 4.8× real time on the 60 s pick-and-place replay (0.2 ms: no better). Restored when the replay ends.
 _PREFETCH_SWITCH_INTERVAL_S = 0.001
+_log = logging.getLogger(__name__)
 
 
 # --- results ----------------------------------------------------------------------------------------------------
@@ -126,6 +135,22 @@ class StageTimes:
         self.items: dict[str, int] = {}
         self.durations: dict[str, list[float]] = {}
         self._lock = threading.Lock()
+
+    def state(self) -> tuple[dict, dict, dict]:
+        """Everything measured, picklable (for :meth:`merge` in another process)."""
+        with self._lock:
+            return dict(self.seconds), dict(self.items), {k: list(v) for k, v in self.durations.items()}
+
+    def merge(self, state: tuple[dict, dict, dict]) -> None:
+        """Add another timer's :meth:`state` (the decoding process's) to this one."""
+        seconds, items, durations = state
+        with self._lock:
+            for stage, value in seconds.items():
+                self.seconds[stage] = self.seconds.get(stage, 0.0) + value
+            for stage, value in items.items():
+                self.items[stage] = self.items.get(stage, 0) + value
+            for stage, values in durations.items():
+                self.durations.setdefault(stage, []).extend(values)
 
     def add(self, stage: str, since: float, items: int = 1) -> float:
         """Add ``now - since`` to ``stage`` as ``items`` items (0: overhead, not an item); returns now."""
@@ -187,6 +212,7 @@ class ReplayResult:
     gaze_samples: int = 0
     invalid_inputs: int = 0
     last_invalid_input: str = ""
+    decoding: str = ""  #: where decoding ran: one of DECODING
 
     @property
     def realtime_factor(self) -> float:
@@ -221,7 +247,7 @@ class ReplayInputs:
     pupil_datums: dict = field(default_factory=dict)  #: eye id → list of pupil datums
     openness_params: OpennessParams = field(default_factory=OpennessParams)
     max_depth_offset_s: float = 0.02
-    prefetch: bool = True  #: decode on background threads (False: everything on the caller's thread)
+    decoding: str = "process"  #: one of DECODING; "process" becomes "threads" if the process cannot start
     notes: list[str] = field(default_factory=list)
     timer: StageTimes = field(default_factory=StageTimes)
     _closers: list = field(default_factory=list)
@@ -235,19 +261,37 @@ class ReplayInputs:
         ``GAZE`` → gaze datum (dict)."""
         ahead = self._ahead
         streams = []
-        if self.world is not None:
+        decoder = self._decoding_process()
+        if decoder is not None:  # world frames and eye openness, in time order
+            streams.append(decoder.events())
+        elif self.world is not None:
             streams.append(ahead(self._world_events, _PREFETCH_FRAMES))
         if self.gaze is not None:
             streams.append(self._gaze_events())
         if self.openness_recorded is not None:
             streams.append(self._recorded_openness_events())
-        for eye_id in sorted(self.eye_videos):
+        for eye_id in sorted(self.eye_videos) if decoder is None else ():
             streams.append(ahead(lambda e=eye_id: self._openness_events(e), 64))
         counter = iter(range(1 << 62))
         # heapq.merge compares tuples: (time, kind, sequence) is unique, so items are never compared.
         keyed = ((((t, kind, next(counter)), item) for t, kind, item in stream) for stream in streams)
         for (t, kind, _), item in heapq.merge(*keyed, key=lambda pair: pair[0]):
             yield t, kind, item
+
+    def _decoding_process(self) -> DecodeProcess | None:
+        if self.decoding != "process" or (self.world is None and not self.eye_videos):
+            return None
+        spec = DecodeSpec(str(self.recording.path), world=self.world is not None,
+                          frame_size=self.world.frame_size if self.world is not None else (0, 0),
+                          eye_ids=tuple(sorted(self.eye_videos)), openness_params=self.openness_params,
+                          max_depth_offset_s=self.max_depth_offset_s)
+        try:
+            return DecodeProcess(spec, note=self.note, timer=self.timer, intrinsics_for=self.world_intrinsics)
+        except OSError as exc:  # e.g. no room in /dev/shm: the threads decode the same, only slower
+            _log.warning("replay of %s: decoding on threads, the decoding process could not start: %s",
+                         self.recording.path, exc)
+            self.decoding = "threads"
+            return None
 
     def _world_events(self):
         world, depth, timer = self.world, self.depth, self.timer
@@ -266,7 +310,7 @@ class ReplayInputs:
                     frames_without_time += 1
                     continue
                 if intrinsics is None:
-                    intrinsics = self._intrinsics(gray.shape[1], gray.shape[0])
+                    intrinsics = self.world_intrinsics(gray.shape[1], gray.shape[0])
                     if intrinsics is None:
                         return
                     if depth_ok and depth.frame_size != (gray.shape[1], gray.shape[0]):
@@ -305,9 +349,10 @@ class ReplayInputs:
                 yield depth_m
 
     def _ahead(self, make_iterator, size):
-        return _prefetched(make_iterator, size) if self.prefetch else make_iterator()
+        return make_iterator() if self.decoding == "inline" else _prefetched(make_iterator, size)
 
-    def _intrinsics(self, width: int, height: int):
+    def world_intrinsics(self, width: int, height: int):
+        """The world camera model for frames of ``width`` x ``height``, or None (noted)."""
         try:
             return self.recording.camera_intrinsics("world", width, height)
         except (RecordingError, DecodeError, OSError) as exc:
@@ -380,7 +425,7 @@ def _time_order(timestamps) -> np.ndarray:
 
 
 def open_inputs(recording, *, openness: str = "auto", openness_params: OpennessParams = OpennessParams(),
-                max_depth_offset_s: float = 0.02, prefetch: bool = True) -> ReplayInputs:
+                max_depth_offset_s: float = 0.02, decoding: str = "process") -> ReplayInputs:
     """Open what the pipeline can use from ``recording`` (a path or :class:`PupilRecording`).
 
     Parameters
@@ -391,23 +436,44 @@ def open_inputs(recording, *, openness: str = "auto", openness_params: OpennessP
         For computing openness from eye video (the blink profile's).
     max_depth_offset_s : float
         A world frame takes the nearest depth frame only if it is at most this far away in time.
-    prefetch : bool
-        Decode video and depth on background threads, a few frames ahead (the result is the same either way).
+    decoding : {"process", "threads", "inline"}
+        Where video, depth and eye video decode, a few frames ahead of the pipeline: in a child process (threads if
+        it cannot start), on background threads, or on the caller's thread. The events are the same either way.
 
     Raises
     ------
     NotARecordingError
         ``recording`` is not a recording folder.
+    ValueError
+        ``openness`` or ``decoding`` is not one of the above.
     """
+    if decoding not in DECODING:
+        raise ValueError(f"decoding must be one of {', '.join(map(repr, DECODING))}, got {decoding!r}")
     rec = recording if isinstance(recording, PupilRecording) else PupilRecording(recording)
     inputs = ReplayInputs(rec, openness_params=openness_params, max_depth_offset_s=float(max_depth_offset_s),
-                          prefetch=bool(prefetch))
+                          decoding=decoding)
     for problem in rec.problems:
         if problem.file.split(".")[0].split("_timestamps")[0] in ("world", "gaze", "pupil", "depth", "eye0", "eye1"):
             inputs.note(str(problem))
     _open_world(inputs)
     _open_gaze(inputs)
     _open_openness(inputs, openness)
+    return inputs
+
+
+def open_for_decoding(recording, *, world: bool, eye_ids, openness_params: OpennessParams,
+                      max_depth_offset_s: float) -> ReplayInputs:
+    """The parts a decoding process decodes, opened for decoding on threads: the world video and depth (``world``)
+    and the eye videos ``eye_ids`` with their pupil datums. The child of :class:`~pupil_plugin.replay_decoder.
+    DecodeProcess` runs this; its ``events()`` are the world frames and eye openness of :func:`open_inputs`'s."""
+    inputs = ReplayInputs(PupilRecording(recording), openness_params=openness_params,
+                          max_depth_offset_s=float(max_depth_offset_s), decoding="threads")
+    if world:
+        _open_world(inputs)
+    if eye_ids:
+        _open_openness(inputs, "video")
+        for eye_id in set(inputs.eye_videos) - set(eye_ids):
+            del inputs.eye_videos[eye_id]
     return inputs
 
 
@@ -604,7 +670,7 @@ def feed(pipeline: Pipeline, events, *, on_output: Callable[[float | None, Pipel
 
 
 def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose], None] | None = None,
-               progress: Callable[[float, float], None] | None = None, prefetch: bool = True) -> ReplayResult:
+               progress: Callable[[float, float], None] | None = None, decoding: str = "process") -> ReplayResult:
     """Replay ``recording`` (path or :class:`PupilRecording`) through a fresh pipeline.
 
     Parameters
@@ -614,8 +680,8 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
         Called with every goal as soon as the pipeline decides it (e.g. ``GoalPublisher.submit``).
     progress : callable(done_s, total_s), optional
         Called after every world frame with the recording time replayed so far.
-    prefetch : bool
-        Decode on background threads (see :func:`open_inputs`).
+    decoding : {"process", "threads", "inline"}
+        Where decoding runs (see :func:`open_inputs`); ``ReplayResult.decoding`` says where it ran.
 
     Raises
     ------
@@ -624,7 +690,7 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
     """
     started = time.perf_counter()
     inputs = open_inputs(recording, openness=config.openness, openness_params=config.pipeline.profile.openness,
-                         prefetch=prefetch)
+                         decoding=decoding)
     rec = inputs.recording
     info = rec.info
     pipeline = Pipeline(config.pipeline, tracker_id=config.tracker_id, unix_minus_pupil_s=info.unix_minus_pupil_s)
@@ -645,7 +711,7 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
     report = None if progress is None else (lambda t: progress(max(0.0, t - info.start_time_synced_s),
                                                               info.duration_s))
     switch_interval_s = sys.getswitchinterval()
-    if prefetch:
+    if decoding != "inline":
         sys.setswitchinterval(_PREFETCH_SWITCH_INTERVAL_S)
     try:
         feed(pipeline, events(), on_output=on_output, timer=inputs.timer, progress=report)
@@ -661,6 +727,7 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
         frames=FrameTrack.from_rows(collector.frames), notes=tuple(inputs.notes), timings=inputs.timer.as_dict(),
         wall_s=time.perf_counter() - started, world_frames=status.frames, gaze_samples=status.gaze_samples,
         invalid_inputs=status.invalid_inputs, last_invalid_input=status.last_invalid_input,
+        decoding=inputs.decoding,
     )
 
 
@@ -738,5 +805,5 @@ def summary_dict(result: ReplayResult) -> dict:
                    "orientation_wxyz": list(g.orientation_wxyz), "quality": g.quality} for g in result.goals],
         "refusals": [{"t_pupil_s": r.t_pupil_s, "reason": r.reason} for r in result.refusals],
         "invalid_inputs": result.invalid_inputs, "last_invalid_input": result.last_invalid_input,
-        "notes": list(result.notes), "timings": result.timings,
+        "decoding": result.decoding, "notes": list(result.notes), "timings": result.timings,
     }

@@ -153,8 +153,8 @@ def _plugin_like(recording, events, rng):
     return tuple(goals), tuple(poses), tuple(statuses)
 
 
-def test_decoding_on_threads_changes_nothing(recording, replayed):
-    inline = run_replay(recording, gaze_config(), prefetch=False)
+def test_decoding_inline_changes_nothing(recording, replayed):
+    inline = run_replay(recording, gaze_config(), decoding="inline")
     assert inline.goals == replayed.goals and inline.headset_poses == replayed.headset_poses
     assert inline.eye_statuses == replayed.eye_statuses and inline.openness == replayed.openness
 

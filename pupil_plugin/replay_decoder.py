@@ -1,0 +1,310 @@
+"""The replay's decoding in a child process: world video, depth and eye video decode beside the pipeline.
+
+Why a process, not threads: the decoders release the GIL while they decode, but the pipeline is Python-heavy and
+holds it for most of each frame, so a decoder back from C waits for it. On the 60 s pick-and-place recording,
+threads reached 4.4–4.8× real time with the pipeline measured at 5.4–6.4 ms per frame beside them against 3.9 ms
+alone (``benchmarks/bench_replay.py``). A child process has a GIL of its own.
+
+What crosses over (one duplex pipe, and a file of ``SLOTS`` frame slots mapped by both processes — in ``/dev/shm``
+where there is one, so it never touches a disk):
+
+- child → parent, per world frame: ``("frames", events, world)``: the eye-openness events since the previous frame
+  (small, pickled) and ``world = (t, slot, has_depth, arrays)``: the frame's gray image and depth are in ``slot``,
+  or in ``arrays`` when they do not fit one; then ``("end", events, notes, times)`` or ``("error", exception)``.
+- parent → child: the number of a slot the parent is done with.
+
+The parent yields each frame as read-only views into its slot. A slot goes back to the child only when the last
+view of it is gone (a finalizer on the slot's array, which numpy keeps as the base of every view), so a consumer
+that keeps frames never sees them overwritten; one that keeps more than ``SLOTS - 1`` gets copies from then on, so
+the child never waits for slots that will not come back.
+
+The child opens the recording itself (:func:`pupil_plugin.replay.open_for_decoding`) and runs the same decoding
+code as the threaded replay, so the frames, the openness samples and their order are the same; what it notes about
+the recording comes back with ``"end"``. If the child dies, the parent says so in a note and the replay ends there.
+"""
+
+from __future__ import annotations
+
+import mmap
+import multiprocessing
+import os
+import sys
+import tempfile
+import time
+import traceback
+import weakref
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["SLOTS", "DecodeSpec", "DecodeProcess"]
+
+#: Frame slots in the shared file: how far the child may run ahead, plus the frames the pipeline still holds.
+SLOTS = 6
+_ALIGN = 64
+#: Eye events the child gathers at most before it sends them without a world frame.
+_MAX_PENDING = 256
+#: How often the parent, waiting for a frame, hands back freed slots and checks that the child is alive.
+_POLL_S = 0.05
+#: A child that sends nothing for this long is taken for hung (one frame takes milliseconds).
+_SILENCE_TIMEOUT_S = 120.0
+_SHM_DIR = Path("/dev/shm")
+
+
+@dataclass(frozen=True)
+class DecodeSpec:
+    """What the child decodes (picklable: it is the child's only argument besides the pipe and the file).
+
+    ``frame_size`` is the world video's (width, height) as its header says; ``eye_ids`` the eye videos to turn into
+    openness (empty: none, e.g. the openness is recorded); ``openness_params`` an ``OpennessParams``.
+    """
+
+    recording: str
+    world: bool
+    frame_size: tuple[int, int]
+    eye_ids: tuple[int, ...]
+    openness_params: object
+    max_depth_offset_s: float
+
+
+def _slot_layout(frame_size: tuple[int, int]) -> tuple[int, int]:
+    """(offset of the depth image, bytes per slot): the gray image first, the float32 depth after it."""
+    width, height = frame_size
+    depth_offset = -(-width * height // _ALIGN) * _ALIGN
+    return depth_offset, depth_offset + 4 * width * height
+
+
+def _ring_file(size: int) -> tuple[str, mmap.mmap]:
+    """A new file of ``size`` bytes, with its space reserved (so a full tmpfs fails here, not as SIGBUS later)."""
+    directory = _SHM_DIR if _SHM_DIR.is_dir() and os.access(_SHM_DIR, os.W_OK) else None
+    fd, path = tempfile.mkstemp(prefix="gaze-robot-replay-", suffix=".frames", dir=directory)
+    try:
+        if hasattr(os, "posix_fallocate"):
+            os.posix_fallocate(fd, 0, size)
+        else:
+            os.ftruncate(fd, size)
+        return path, mmap.mmap(fd, size)
+    except BaseException:
+        os.unlink(path)
+        raise
+    finally:
+        os.close(fd)
+
+
+class DecodeProcess:
+    """A child process decoding one recording's world video + depth and eye videos, and the parent's end of it.
+
+    Parameters
+    ----------
+    spec : DecodeSpec
+    note : callable(str)
+        Receives what the child noted about the recording, and a note if the child dies.
+    timer : StageTimes
+        The child's stage times are added to it (``"decoding process start"``: until the first frame;
+        ``"waiting for decoded frames"``: the parent waiting on the child, per world frame).
+    intrinsics_for : callable(width, height) -> CameraIntrinsics or None
+        The world camera model for a frame size (the parent's; the child checks it too, and stops the world stream
+        if there is none).
+
+    Raises
+    ------
+    OSError
+        No room for the frame slots, or the process cannot start. Nothing is left behind.
+    """
+
+    def __init__(self, spec: DecodeSpec, *, note: Callable[[str], None], timer, intrinsics_for):
+        self._spec, self._note, self._timer, self._intrinsics_for = spec, note, timer, intrinsics_for
+        self._depth_offset, self._slot_bytes = _slot_layout(spec.frame_size)
+        self._path, self._ring = _ring_file(max(SLOTS * self._slot_bytes, _ALIGN))
+        context = multiprocessing.get_context("spawn")  # never fork: the parent may run OpenCV or Zenoh threads
+        self._conn, child_conn = context.Pipe(duplex=True)
+        self._process = context.Process(target=_child_main, name="gaze-robot-replay-decoder", daemon=True,
+                                        args=(child_conn, self._path, SLOTS, spec))
+        try:
+            self._process.start()
+        except BaseException:
+            self._conn.close()
+            self._forget_file()
+            raise
+        finally:
+            child_conn.close()
+        self._buffer = memoryview(self._ring)
+        self._views_out: set[int] = set()
+        self._freed: list[int] = []  # appended by finalizers, on whatever thread drops a frame
+        self._frames = 0
+
+    def events(self) -> Iterator[tuple[float, int, object]]:
+        """``(t_pupil_s, kind, item)`` of the world frames and eye-openness samples, in time order."""
+        from pupil_plugin.core.pipeline import WorldFrame
+        from pupil_plugin.replay import WORLD
+
+        intrinsics: dict = {}
+        tick = time.perf_counter()
+        stage = "decoding process start"
+        try:
+            while True:
+                message = self._receive()
+                tick = self._timer.add(stage, tick)
+                stage = "waiting for decoded frames"
+                if message is None:
+                    return
+                kind = message[0]
+                if kind == "error":
+                    raise message[1]
+                yield from message[1]
+                if kind == "end":
+                    self._end(*message[2:])
+                    return
+                world = message[2]
+                if world is None:
+                    continue
+                t, slot, has_depth, arrays = world
+                gray, depth_m = arrays if slot is None else self._arrays(slot, has_depth)
+                size = (gray.shape[1], gray.shape[0])
+                if size not in intrinsics:
+                    intrinsics[size] = self._intrinsics_for(*size)
+                self._frames += 1
+                yield t, WORLD, WorldFrame(t, gray, depth_m, intrinsics[size])
+                tick = time.perf_counter()
+        finally:
+            self._stop()
+
+    # --- the parent's side of the protocol --------------------------------------------------------------------
+
+    def _receive(self):
+        """The child's next message, or None when it died or went silent (noted)."""
+        waited_s = 0.0
+        while True:
+            self._hand_back_freed()
+            try:
+                if self._conn.poll(_POLL_S):
+                    return self._conn.recv()
+                if not self._process.is_alive() and not self._conn.poll(0):  # its last words may be in flight
+                    break
+            except (EOFError, OSError):
+                break
+            waited_s += _POLL_S
+            if waited_s > _SILENCE_TIMEOUT_S:
+                self._note(f"the decoding process sent nothing for {_SILENCE_TIMEOUT_S:.0f} s after "
+                           f"{self._frames} world frames: the replay ends there")
+                return None
+        self._process.join(timeout=1.0)
+        self._note(f"the decoding process stopped unexpectedly (exit code {self._process.exitcode}) after "
+                   f"{self._frames} world frames: world.mp4, the depth and the eye videos were not decoded past "
+                   f"that point, and the replay ends there")
+        return None
+
+    def _hand_back_freed(self) -> None:
+        while self._freed:
+            slot = self._freed.pop()
+            self._views_out.discard(slot)
+            try:
+                self._conn.send(slot)
+            except OSError:  # the child is gone; _receive says so
+                return
+
+    def _arrays(self, slot: int, has_depth: bool):
+        """Read-only views of ``slot`` (or copies, when the consumer keeps too many frames)."""
+        width, height = self._spec.frame_size
+        flat = np.frombuffer(self._buffer, np.uint8, count=self._slot_bytes, offset=slot * self._slot_bytes)
+        gray = flat[:width * height].reshape(height, width)
+        depth_m = None
+        if has_depth:
+            depth_m = flat[self._depth_offset:self._depth_offset + 4 * width * height].view(np.float32)
+            depth_m = depth_m.reshape(height, width)
+        self._hand_back_freed()
+        if len(self._views_out) >= SLOTS - 1:
+            gray, depth_m = gray.copy(), None if depth_m is None else depth_m.copy()
+            self._freed.append(slot)
+        else:
+            self._views_out.add(slot)
+            weakref.finalize(flat, self._freed.append, slot)
+        for image in (gray, depth_m):
+            if image is not None:
+                image.flags.writeable = False
+        return gray, depth_m
+
+    def _end(self, notes, times) -> None:
+        for text in notes:
+            self._note(text)
+        self._timer.merge(times)
+
+    def _stop(self) -> None:
+        try:
+            self._conn.close()
+        finally:
+            self._process.join(timeout=5.0)
+            if self._process.is_alive():
+                self._process.terminate()
+                self._process.join(timeout=5.0)
+            self._forget_file()
+
+    def _forget_file(self) -> None:
+        try:
+            os.unlink(self._path)
+        except FileNotFoundError:
+            pass
+        # The mapping itself goes when the last frame view does (closing it under live views would be an error).
+
+
+# --- the child ----------------------------------------------------------------------------------------------------
+
+
+def _child_main(conn, path: str, slots: int, spec: DecodeSpec) -> None:
+    try:
+        with open(path, "r+b") as f:
+            ring = mmap.mmap(f.fileno(), 0)
+        _serve(conn, memoryview(ring), slots, spec)
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        pass  # the parent stopped listening: nothing to say, nobody to say it to
+    except BaseException as exc:  # handed to the parent, which raises it
+        try:
+            conn.send(("error", exc))
+        except Exception:
+            text = "".join(traceback.format_exception(exc))
+            conn.send(("error", RuntimeError(f"the decoding process failed:\n{text}")))
+    finally:
+        conn.close()
+
+
+def _serve(conn, ring: memoryview, slots: int, spec: DecodeSpec) -> None:
+    from pupil_plugin.replay import WORLD, open_for_decoding
+
+    # The child's own decoder threads (world video, depth, each eye) meet the GIL here, as in the threaded replay.
+    sys.setswitchinterval(0.001)
+    inputs = open_for_decoding(spec.recording, world=spec.world, eye_ids=spec.eye_ids,
+                               openness_params=spec.openness_params, max_depth_offset_s=spec.max_depth_offset_s)
+    width, height = spec.frame_size
+    depth_offset, slot_bytes = _slot_layout(spec.frame_size)
+    free = list(range(slots))
+    pending: list = []
+    try:
+        for t, kind, item in inputs.events():
+            if kind != WORLD:
+                pending.append((t, kind, item))
+                if len(pending) >= _MAX_PENDING:  # e.g. no world video: eye events only
+                    conn.send(("frames", pending, None))
+                    pending = []
+                continue
+            gray, depth_m = item.bgr, item.depth_m
+            fits = gray.shape == (height, width) and (depth_m is None or depth_m.shape == (height, width))
+            if not fits:
+                conn.send(("frames", pending, (t, None, depth_m is not None, (gray, depth_m))))
+            else:
+                while conn.poll():
+                    free.append(conn.recv())
+                if not free:
+                    free.append(conn.recv())
+                slot = free.pop()
+                base = slot * slot_bytes
+                np.frombuffer(ring, np.uint8, count=width * height, offset=base).reshape(height, width)[:] = gray
+                if depth_m is not None:
+                    np.frombuffer(ring, np.float32, count=width * height,
+                                  offset=base + depth_offset).reshape(height, width)[:] = depth_m
+                conn.send(("frames", pending, (t, slot, depth_m is not None, None)))
+            pending = []
+        conn.send(("end", pending, list(inputs.notes), inputs.timer.state()))
+    finally:
+        inputs.close()

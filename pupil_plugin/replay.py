@@ -251,6 +251,7 @@ class ReplayInputs:
     notes: list[str] = field(default_factory=list)
     timer: StageTimes = field(default_factory=StageTimes)
     _closers: list = field(default_factory=list)
+    _decoder: DecodeProcess | None = None  #: started by open_inputs, so it starts up while the caller sets up
 
     def note(self, text: str) -> None:
         if text not in self.notes:
@@ -261,7 +262,9 @@ class ReplayInputs:
         ``GAZE`` → gaze datum (dict)."""
         ahead = self._ahead
         streams = []
-        decoder = self._decoding_process()
+        decoder, self._decoder = self._decoder, None
+        if decoder is None:
+            decoder = self._decoding_process()
         if decoder is not None:  # world frames and eye openness, in time order
             streams.append(decoder.events())
         elif self.world is not None:
@@ -412,6 +415,9 @@ class ReplayInputs:
             tick = time.perf_counter()
 
     def close(self) -> None:
+        if self._decoder is not None:
+            self._decoder.close()
+            self._decoder = None
         for closer in self._closers:
             closer()
         self._closers.clear()
@@ -458,6 +464,7 @@ def open_inputs(recording, *, openness: str = "auto", openness_params: OpennessP
     _open_world(inputs)
     _open_gaze(inputs)
     _open_openness(inputs, openness)
+    inputs._decoder = inputs._decoding_process()
     return inputs
 
 

@@ -117,11 +117,12 @@ class DecodeProcess:
     def __init__(self, spec: DecodeSpec, *, note: Callable[[str], None], timer, intrinsics_for):
         self._spec, self._note, self._timer, self._intrinsics_for = spec, note, timer, intrinsics_for
         self._depth_offset, self._slot_bytes = _slot_layout(spec.frame_size)
-        self._path, self._ring = _ring_file(max(SLOTS * self._slot_bytes, _ALIGN))
+        #: The file of frame slots (removed by close(); frames handed out stay readable).
+        self.frame_file, self._ring = _ring_file(max(SLOTS * self._slot_bytes, _ALIGN))
         context = multiprocessing.get_context("spawn")  # never fork: the parent may run OpenCV or Zenoh threads
         self._conn, child_conn = context.Pipe(duplex=True)
         self._process = context.Process(target=_child_main, name="gaze-robot-replay-decoder", daemon=True,
-                                        args=(child_conn, self._path, SLOTS, spec))
+                                        args=(child_conn, self.frame_file, SLOTS, spec))
         try:
             self._process.start()
         except BaseException:
@@ -169,7 +170,7 @@ class DecodeProcess:
                 yield t, WORLD, WorldFrame(t, gray, depth_m, intrinsics[size])
                 tick = time.perf_counter()
         finally:
-            self._stop()
+            self.close()
 
     # --- the parent's side of the protocol --------------------------------------------------------------------
 
@@ -231,7 +232,10 @@ class DecodeProcess:
             self._note(text)
         self._timer.merge(times)
 
-    def _stop(self) -> None:
+    def close(self) -> None:
+        """Stop the child (if it still runs) and remove the frame file; frames already handed out stay valid."""
+        if self._conn.closed:
+            return
         try:
             self._conn.close()
         finally:
@@ -243,7 +247,7 @@ class DecodeProcess:
 
     def _forget_file(self) -> None:
         try:
-            os.unlink(self._path)
+            os.unlink(self.frame_file)
         except FileNotFoundError:
             pass
         # The mapping itself goes when the last frame view does (closing it under live views would be an error).

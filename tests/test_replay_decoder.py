@@ -3,11 +3,9 @@ frames that stay intact however long a consumer keeps them, and a child that fai
 
 from __future__ import annotations
 
-import glob
 import multiprocessing
 import os
 import signal
-import tempfile
 
 import numpy as np
 import pytest
@@ -95,8 +93,7 @@ def test_the_replay_gives_the_same_results_wherever_it_decodes(recording):
 
 
 def test_frames_that_do_not_fit_a_slot_come_through_the_pipe(recording, inline_events):
-    spec = DecodeSpec(str(recording), world=True, frame_size=(64, 48), eye_ids=(0,),
-                      openness_params=CONFIG.pipeline.profile.openness, max_depth_offset_s=0.02)
+    spec = _spec(recording, frame_size=(64, 48))
     inputs = open_inputs(recording, decoding="inline")
     try:
         process = DecodeProcess(spec, note=inputs.note, timer=inputs.timer, intrinsics_for=inputs.world_intrinsics)
@@ -108,13 +105,23 @@ def test_frames_that_do_not_fit_a_slot_come_through_the_pipe(recording, inline_e
     assert all(_same_event(a, b) for a, b in zip(events, expected))
 
 
-def test_the_frame_file_is_removed(recording):
-    pattern = os.path.join("/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir(),
-                           "gaze-robot-replay-*")
-    before = set(glob.glob(pattern))
-    result = run_replay(recording, CONFIG)
-    assert result.decoding == "process"
-    assert set(glob.glob(pattern)) == before
+def _spec(recording, **overrides) -> DecodeSpec:
+    settings = dict(world=True, frame_size=(640, 360), eye_ids=(0,), openness_params=CONFIG.pipeline.profile.openness,
+                    max_depth_offset_s=0.02)
+    return DecodeSpec(str(recording), **{**settings, **overrides})
+
+
+@pytest.mark.parametrize("iterate", [True, False])
+def test_the_frame_file_is_removed(recording, iterate):
+    process = DecodeProcess(_spec(recording), note=lambda text: None, timer=StageTimes(),
+                            intrinsics_for=lambda w, h: None)
+    assert os.path.exists(process.frame_file)
+    if iterate:
+        frames = [item for _, kind, item in process.events() if kind == WORLD]
+        assert len(frames) == 69 and frames[-1].bgr.any()  # still readable after the file is gone
+    else:
+        process.close()
+    assert not os.path.exists(process.frame_file)
 
 
 def test_an_error_in_the_child_is_raised_in_the_parent(tmp_path):

@@ -106,7 +106,7 @@ def depth_m_from_units(depth_units, depth_unit_m: float = DEFAULT_DEPTH_UNIT_M) 
     units = np.asarray(depth_units)
     if units.dtype != np.uint16 or units.ndim != 2:
         raise ValueError(f"depth_units must be (H, W) uint16, got {units.dtype} {units.shape}")
-    return _metres_table(_check_unit(depth_unit_m))[units]
+    return _metres_table(_check_unit(depth_unit_m)).take(units)  # take: the same values as [units], twice as fast
 
 
 @functools.lru_cache(maxsize=4)

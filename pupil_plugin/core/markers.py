@@ -134,6 +134,7 @@ def to_gray(image) -> np.ndarray:
 
 
 _GRAY_FROM = {3: cv2.COLOR_BGR2GRAY, 4: cv2.COLOR_BGRA2GRAY}  # cvtColor codes by channel count
+_CHANNELS = (1, *_GRAY_FROM)
 
 
 def _gray_code(image: np.ndarray) -> int | None:
@@ -147,9 +148,9 @@ def _gray_code(image: np.ndarray) -> int | None:
     raise ValueError(f"image must be (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {image.shape}")
 
 
-# Side k of a quadrilateral runs from corner k to corner _NEXT[k]; corner k joins sides _PREV[k] and k.
+# Side k of a quadrilateral runs from corner k to corner _NEXT[k]; corner k joins sides _SIDES_AT[k] = (k - 1, k).
 _NEXT = np.array([1, 2, 3, 0])
-_PREV = np.array([3, 0, 1, 2])
+_SIDES_AT = np.array([[3, 0], [0, 1], [1, 2], [2, 3]])
 _FLIP_Y = np.array([1.0, -1.0])  # with x and y swapped, (dx, dy) becomes (dy, -dx): a quarter turn
 
 
@@ -261,11 +262,13 @@ def _refine(image: np.ndarray, corners: np.ndarray, search: np.ndarray, samples_
     edges = centres + outward[:, None] * shift  # (2, S, N, 4)
     lines, fitted = _fit_lines(edges.reshape(2, per_side, -1), ok.reshape(per_side, -1))
     lines = lines.reshape(n, 4, 3)
-    refined = _intersect(np.stack([lines[:, _PREV], lines], axis=2))  # corner k joins side k - 1 and side k
+    refined = _intersect(lines[:, _SIDES_AT])
     moved = refined - corners
     distance = np.sqrt((moved * moved).sum(axis=2))
     # Each edge may move by up to search_px across itself, so a corner by up to about twice that (NaN fails too).
     good = (fitted.reshape(n, 4) & (distance <= 2 * search[:, None])).all(axis=1)
+    if good.all():
+        return refined, good, distance
     return np.where(good[:, None, None], refined, corners), good, distance
 
 
@@ -362,10 +365,10 @@ def _intersect(pairs: np.ndarray) -> np.ndarray:
     """
     normals = pairs[..., :2]
     safe = np.abs(normals[..., 0, 0] * normals[..., 1, 1] - normals[..., 0, 1] * normals[..., 1, 0]) > 1e-9
-    if not safe.all():
-        normals = np.where(safe[..., None, None], normals, np.eye(2))
-    points = np.linalg.solve(normals, pairs[..., 2:])[..., 0]
-    return points if safe.all() else np.where(safe[..., None], points, np.nan)
+    if safe.all():
+        return np.linalg.solve(normals, pairs[..., 2:])[..., 0]
+    points = np.linalg.solve(np.where(safe[..., None, None], normals, np.eye(2)), pairs[..., 2:])[..., 0]
+    return np.where(safe[..., None], points, np.nan)
 
 
 def _unpack(corners, ids) -> tuple[np.ndarray, np.ndarray]:
@@ -724,6 +727,7 @@ class TrackingMarkerDetector:
         self.codes = dictionary_codes(self.detector.getDictionary())
         self._codebook = _Codebook.of(self.codes)
         self._distorted = intrinsics.has_distortion
+        self._image_shape = (intrinsics.height, intrinsics.width)
         self._cells = self.codes.shape[1]
         # Regions are small: keep the full frame's minimum marker perimeter in pixels, not relative to the region,
         # so they neither find smaller markers than a full scan would nor chase tiny candidates.
@@ -757,8 +761,11 @@ class TrackingMarkerDetector:
             expected too.
         """
         image = np.asarray(image)
-        _gray_code(image)  # checks dtype and channels without converting the whole frame
-        self.intrinsics.check_image(image)
+        shape = image.shape
+        if not (image.dtype == np.uint8 and shape[:2] == self._image_shape
+                and (len(shape) == 2 or (len(shape) == 3 and shape[2] in _CHANNELS))):
+            _gray_code(image)  # raise for the wrong dtype or channels without converting the whole frame…
+            self.intrinsics.check_image(image)  # …or for the wrong size
         ids, corners, expected_count = self._expected(expected_ids, expected_corners_px)
         if len(ids) == 0:
             return self._remember(self._full_frame(image))
@@ -789,18 +796,18 @@ class TrackingMarkerDetector:
         else:
             ids = np.asarray(expected_ids, dtype=np.int64).reshape(-1)
             corners = np.asarray(expected_corners_px, dtype=np.float64).reshape(len(ids), 4, 2)
-            finite = np.isfinite(corners)
-            if not finite.all():
-                keep = finite.reshape(len(ids), 8).all(axis=1)
+            if not math.isfinite(corners.sum()):  # a sum of finite values may overflow: then the rows decide
+                keep = np.isfinite(corners).reshape(len(ids), 8).all(axis=1)
                 ids, corners = ids[keep], corners[keep]
         state = self._state
         if len(state.ids) == 0:
             return ids, corners, len(ids)
         given = set(ids.tolist())
-        remembered = np.array([i not in given for i in state.ids.tolist()], dtype=bool)
+        remembered = [i not in given for i in state.ids.tolist()]
+        if not any(remembered):  # the usual frame: the caller expects every marker we remember
+            return ids, corners, len(ids)
+        remembered = np.array(remembered)
         count = len(ids) + int(np.count_nonzero(remembered & (state.age == 0)))
-        if not remembered.any():
-            return ids, corners, count
         return (np.concatenate([ids, state.ids[remembered]]),
                 np.concatenate([corners, state.corners_px[remembered]]), count)
 
@@ -822,7 +829,8 @@ class TrackingMarkerDetector:
 
     def _track(self, image, ids, corners):
         sides = _sides(corners)
-        search = np.minimum(np.maximum(0.9 * (sides[2].min(axis=1) / self._cells), 1.5), self.params.track_search_px)
+        cells, cap = self._cells, self.params.track_search_px
+        search = np.array([min(max(0.9 * (side / cells), 1.5), cap) for side in sides[2].min(axis=1).tolist()])
         tracked, ok, moved = _refine(image, corners, search, 6, 20.0, sides)
         # Profiles taken across a badly predicted edge measure it less well: measure again where it moved.
         again = ok & (moved.max(axis=1) > 1.0)
@@ -896,6 +904,10 @@ class TrackingMarkerDetector:
         missing = state.age < self.params.memory_frames
         if len(centres) and missing.any():
             missing &= ~_near(state.centres_px, centres, _extent(detections.corners_px))
+        if not missing.any():  # the usual frame: every marker remembered was found again
+            state.ids, state.corners_px = detections.ids.copy(), detections.corners_px.copy()
+            state.centres_px, state.age = centres, np.zeros(len(centres), np.int64)
+            return detections
         state.ids = np.concatenate([detections.ids, state.ids[missing]])
         state.corners_px = np.concatenate([detections.corners_px, state.corners_px[missing]])
         state.centres_px = np.concatenate([centres, state.centres_px[missing]])

@@ -26,13 +26,16 @@ the recording comes back with ``"end"``. If the child dies, the parent says so i
 from __future__ import annotations
 
 import mmap
-import multiprocessing
 import os
+import signal
+import socket
+import subprocess
 import sys
 import tempfile
 import time
 import traceback
 import weakref
+from multiprocessing.connection import Connection
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,18 +122,24 @@ class DecodeProcess:
         self._depth_offset, self._slot_bytes = _slot_layout(spec.frame_size)
         #: The file of frame slots (removed by close(); frames handed out stay readable).
         self.frame_file, self._ring = _ring_file(max(SLOTS * self._slot_bytes, _ALIGN))
-        context = multiprocessing.get_context("spawn")  # never fork: the parent may run OpenCV or Zenoh threads
-        self._conn, child_conn = context.Pipe(duplex=True)
-        self._process = context.Process(target=_child_main, name="gaze-robot-replay-decoder", daemon=True,
-                                        args=(child_conn, self.frame_file, SLOTS, spec))
+        # A fresh interpreter, not a fork (the parent may run OpenCV or Zenoh threads) and not multiprocessing's
+        # spawn (which re-imports the caller's main script: a script without a __main__ guard would start over).
+        ours, theirs = socket.socketpair()
+        self._conn = Connection(ours.detach())
+        package_root = str(Path(__file__).resolve().parents[1])
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, (package_root, os.environ.get("PYTHONPATH")))))
         try:
-            self._process.start()
+            self._process = subprocess.Popen([sys.executable, "-m", __name__, str(theirs.fileno())],
+                                             pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, env=env)
+            self._conn.send((self.frame_file, SLOTS, spec))
         except BaseException:
             self._conn.close()
             self._forget_file()
             raise
         finally:
-            child_conn.close()
+            theirs.close()
+        #: The decoding process's id.
+        self.pid = self._process.pid
         self._buffer = memoryview(self._ring)
         self._views_out: set[int] = set()
         self._freed: list[int] = []  # appended by finalizers, on whatever thread drops a frame
@@ -182,7 +191,7 @@ class DecodeProcess:
             try:
                 if self._conn.poll(_POLL_S):
                     return self._conn.recv()
-                if not self._process.is_alive() and not self._conn.poll(0):  # its last words may be in flight
+                if self._process.poll() is not None and not self._conn.poll(0):  # its last words may be in flight
                     break
             except (EOFError, OSError):
                 break
@@ -191,8 +200,7 @@ class DecodeProcess:
                 self._note(f"the decoding process sent nothing for {_SILENCE_TIMEOUT_S:.0f} s after "
                            f"{self._frames} world frames: the replay ends there")
                 return None
-        self._process.join(timeout=1.0)
-        self._note(f"the decoding process stopped unexpectedly (exit code {self._process.exitcode}) after "
+        self._note(f"the decoding process stopped unexpectedly ({_exit_status(self._process)}) after "
                    f"{self._frames} world frames: world.mp4, the depth and the eye videos were not decoded past "
                    f"that point, and the replay ends there")
         return None
@@ -237,12 +245,13 @@ class DecodeProcess:
         if self._conn.closed:
             return
         try:
-            self._conn.close()
+            self._conn.close()  # the child sees the end of its pipe and stops
+            try:
+                self._process.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self._process.kill()
+                self._process.wait()
         finally:
-            self._process.join(timeout=5.0)
-            if self._process.is_alive():
-                self._process.terminate()
-                self._process.join(timeout=5.0)
             self._forget_file()
 
     def _forget_file(self) -> None:
@@ -253,11 +262,28 @@ class DecodeProcess:
         # The mapping itself goes when the last frame view does (closing it under live views would be an error).
 
 
+def _exit_status(process: subprocess.Popen) -> str:
+    try:
+        process.wait(timeout=1.0)
+    except subprocess.TimeoutExpired:
+        return "still running"
+    code = process.returncode
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
 # --- the child ----------------------------------------------------------------------------------------------------
 
 
-def _child_main(conn, path: str, slots: int, spec: DecodeSpec) -> None:
+def _child_main(fd: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops us by closing the pipe
+    conn = Connection(fd)
     try:
+        path, slots, spec = conn.recv()
         with open(path, "r+b") as f:
             ring = mmap.mmap(f.fileno(), 0)
         _serve(conn, memoryview(ring), slots, spec)
@@ -312,3 +338,7 @@ def _serve(conn, ring: memoryview, slots: int, spec: DecodeSpec) -> None:
         conn.send(("end", pending, list(inputs.notes), inputs.timer.state()))
     finally:
         inputs.close()
+
+
+if __name__ == "__main__":
+    _child_main(int(sys.argv[1]))

@@ -3,7 +3,6 @@ frames that stay intact however long a consumer keeps them, and a child that fai
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import signal
 
@@ -132,21 +131,19 @@ def test_an_error_in_the_child_is_raised_in_the_parent(tmp_path):
         list(process.events())
 
 
-def test_a_child_that_dies_ends_the_replay_with_a_note(recording):
-    inputs = open_inputs(recording)
+def test_a_child_that_dies_ends_the_stream_with_a_note(recording):
+    notes = []
+    process = DecodeProcess(_spec(recording), note=notes.append, timer=StageTimes(), intrinsics_for=lambda w, h: None)
     world = 0
-    try:
-        for _, kind, _ in inputs.events():
-            if kind == WORLD:
-                world += 1
-                if world == 5:
-                    (child,) = [p for p in multiprocessing.active_children() if p.name == "gaze-robot-replay-decoder"]
-                    os.kill(child.pid, signal.SIGKILL)
-    finally:
-        inputs.close()
-    assert 5 <= world < 69
-    assert any("decoding process stopped unexpectedly" in note and f"after {world} world frames" in note
-               for note in inputs.notes), inputs.notes
+    for _, kind, _ in process.events():
+        if kind == WORLD:
+            world += 1
+            if world == 5:
+                os.kill(process.pid, signal.SIGKILL)
+    assert 5 <= world < 69  # what was sent before it died still arrives
+    assert notes == [f"the decoding process stopped unexpectedly (killed by SIGKILL) after {world} world frames: "
+                     f"world.mp4, the depth and the eye videos were not decoded past that point, and the replay "
+                     f"ends there"]
 
 
 def test_no_room_for_the_frames_falls_back_to_threads(recording, monkeypatch):

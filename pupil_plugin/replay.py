@@ -251,6 +251,9 @@ class ReplayInputs:
     notes: list[str] = field(default_factory=list)
     timer: StageTimes = field(default_factory=StageTimes)
     _closers: list = field(default_factory=list)
+    #: Called with each world frame's time before its depth is decoded: the array to decode into, or None for a new
+    #: one (the decoding process decodes straight into its frame slots).
+    depth_buffer: Callable[[float], np.ndarray | None] | None = None
     _decoder: DecodeProcess | None = None  #: started by open_inputs, so it starts up while the caller sets up
 
     def note(self, text: str) -> None:
@@ -364,11 +367,12 @@ class ReplayInputs:
             return None
 
     def _depth_for(self, t: float):
+        out = None if self.depth_buffer is None else self.depth_buffer(t)
         index = self.depth.nearest(t)
         if index < 0 or abs(float(self.depth.timestamps[index]) - t) > self.max_depth_offset_s:
             return None
         try:
-            return self.depth.depth_m(index)
+            return self.depth.depth_m(index, out=out)
         except DecodeError as exc:
             self.note(f"{self.depth.path.name}: {exc} (such frames replay without depth)")
             return None

@@ -25,13 +25,16 @@ the recording comes back with ``"end"``. If the child dies, the parent says so i
 
 from __future__ import annotations
 
+import collections
 import mmap
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import traceback
 import weakref
@@ -299,16 +302,78 @@ def _child_main(fd: int) -> None:
         conn.close()
 
 
-def _serve(conn, ring: memoryview, slots: int, spec: DecodeSpec) -> None:
+class _ChildSlots:
+    """The child's view of the frame slots: which are free (the parent hands them back through the pipe, read here
+    by a thread of its own, so a decoder waiting for a slot never waits on the main thread) and which one each world
+    frame went into."""
+
+    def __init__(self, conn, ring: memoryview, count: int, frame_size: tuple[int, int]):
+        self._ring, self._width, self._height = ring, *frame_size
+        self._depth_offset, self._slot_bytes = _slot_layout(frame_size)
+        self._free: queue.SimpleQueue = queue.SimpleQueue()
+        for slot in range(count):
+            self._free.put(slot)
+        self._with_depth: collections.deque = collections.deque()  # (t, slot) the depth decoder took, in order
+        threading.Thread(target=self._receive, args=(conn,), name="replay-decoder-slots", daemon=True).start()
+
+    def _receive(self, conn) -> None:
+        try:
+            while True:
+                self._free.put(conn.recv())
+        except (EOFError, OSError):
+            self._free.put(None)  # the parent is gone: whoever waits for a slot stops
+
+    def _take(self) -> int:
+        slot = self._free.get()
+        if slot is None:
+            self._free.put(None)
+            raise EOFError("the replay stopped listening")
+        return slot
+
+    def depth_buffer(self, t: float) -> np.ndarray:
+        """A free slot's depth image, for the world frame at ``t``: the depth decoder's thread asks for one per world
+        frame, in the order of the frames, whether or not the frame has depth."""
+        slot = self._take()
+        self._with_depth.append((t, slot))
+        return self._image(slot, np.float32, self._depth_offset)
+
+    def depth_slot(self, t: float) -> int | None:
+        """The slot the depth decoder took for the world frame at ``t`` (None when it is not decoding depth)."""
+        if not self._with_depth:
+            return None
+        t_depth, slot = self._with_depth.popleft()
+        if t_depth != t:
+            raise RuntimeError(f"the depth decoder is at the world frame of {t_depth!r} s, the video at {t!r} s")
+        return slot
+
+    def for_frame(self, t: float, gray: np.ndarray) -> int:
+        """The slot of the world frame at ``t`` (its depth's, or a new one), with ``gray`` written into it."""
+        slot = self.depth_slot(t)
+        if slot is None:
+            slot = self._take()
+        self._image(slot, np.uint8, 0)[:] = gray
+        return slot
+
+    def release(self, slot: int) -> None:
+        self._free.put(slot)
+
+    def _image(self, slot: int, dtype, offset: int) -> np.ndarray:
+        return np.frombuffer(self._ring, dtype, count=self._width * self._height,
+                             offset=slot * self._slot_bytes + offset).reshape(self._height, self._width)
+
+
+def _serve(conn, ring: memoryview, count: int, spec: DecodeSpec) -> None:
     from pupil_plugin.replay import WORLD, open_for_decoding
 
     # The child's own decoder threads (world video, depth, each eye) meet the GIL here, as in the threaded replay.
     sys.setswitchinterval(0.001)
     inputs = open_for_decoding(spec.recording, world=spec.world, eye_ids=spec.eye_ids,
                                openness_params=spec.openness_params, max_depth_offset_s=spec.max_depth_offset_s)
+    slots = _ChildSlots(conn, ring, count, spec.frame_size)
     width, height = spec.frame_size
-    depth_offset, slot_bytes = _slot_layout(spec.frame_size)
-    free = list(range(slots))
+    depth_size = inputs.depth.frame_size if inputs.depth is not None else None
+    if depth_size == spec.frame_size:  # depth of another size is not used: the world stream says so
+        inputs.depth_buffer = slots.depth_buffer
     pending: list = []
     try:
         for t, kind, item in inputs.events():
@@ -319,21 +384,15 @@ def _serve(conn, ring: memoryview, slots: int, spec: DecodeSpec) -> None:
                     pending = []
                 continue
             gray, depth_m = item.bgr, item.depth_m
-            fits = gray.shape == (height, width) and (depth_m is None or depth_m.shape == (height, width))
-            if not fits:
-                conn.send(("frames", pending, (t, None, depth_m is not None, (gray, depth_m))))
-            else:
-                while conn.poll():
-                    free.append(conn.recv())
-                if not free:
-                    free.append(conn.recv())
-                slot = free.pop()
-                base = slot * slot_bytes
-                np.frombuffer(ring, np.uint8, count=width * height, offset=base).reshape(height, width)[:] = gray
-                if depth_m is not None:
-                    np.frombuffer(ring, np.float32, count=width * height,
-                                  offset=base + depth_offset).reshape(height, width)[:] = depth_m
+            if gray.shape == (height, width):
+                slot = slots.for_frame(t, gray)  # the depth, if any, is in it already
                 conn.send(("frames", pending, (t, slot, depth_m is not None, None)))
+            else:  # a frame of another size than the video said: through the pipe
+                slot = slots.depth_slot(t)
+                conn.send(("frames", pending, (t, None, depth_m is not None,
+                                               (gray, None if depth_m is None else depth_m.copy()))))
+                if slot is not None:
+                    slots.release(slot)
             pending = []
         conn.send(("end", pending, list(inputs.notes), inputs.timer.state()))
     finally:

@@ -182,3 +182,24 @@ def test_coarse_frames_read_back_as_their_exact_upsampling(tmp_path):
     assert np.array_equal(reader.units(0), cv2.resize(coarse, (128, 72), interpolation=cv2.INTER_NEAREST_EXACT))
     assert np.array_equal(reader.units(1), np.full((72, 128), 7, np.uint16))
     reader.close()
+
+
+def test_depth_decodes_into_a_given_array(tmp_path):
+    rng = np.random.default_rng(5)
+    coarse = rng.integers(0, 4000, size=(38, 67), dtype=np.uint16)
+    full = random_units(rng)
+    with DepthWriter(tmp_path, frame_size=(W, H)) as writer:
+        writer.write_units(full, 1.0)
+        writer.write_units_coarse(coarse[:H // 2, :W // 2], 2.0)
+    with DepthReader(tmp_path) as reader:
+        for i in (0, 1):
+            out = np.full((H, W), np.nan, np.float32)
+            got = reader.depth_m(i, out=out)
+            assert got is out or np.shares_memory(got, out)
+            assert np.array_equal(out, reader.depth_m(i))  # the same values as a new array
+        # The metres of depth_m_from_units, whichever path decoded them.
+        np.testing.assert_array_equal(reader.depth_m(0), depth_m_from_units(full))
+        for bad in (np.zeros((H, W), np.float64), np.zeros((H, W + 1), np.float32),
+                    np.zeros((W, H), np.float32).T):
+            with pytest.raises(ValueError, match="out must be"):
+                reader.depth_m(0, out=bad)

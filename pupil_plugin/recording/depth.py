@@ -276,13 +276,27 @@ class DepthReader:
             units = cv2.resize(units, self.frame_size, interpolation=cv2.INTER_NEAREST_EXACT)
         return units
 
-    def depth_m(self, index: int) -> np.ndarray:
-        """Frame ``index`` in metres: (H, W) float32, 0 = no depth."""
+    def depth_m(self, index: int, *, out: np.ndarray | None = None) -> np.ndarray:
+        """Frame ``index`` in metres: (H, W) float32, 0 = no depth; decoded into ``out`` (and returned) if given.
+
+        Raises
+        ------
+        DecodeError
+            The record is damaged.
+        ValueError
+            ``out`` is not a C-contiguous (H, W) float32 array of :attr:`frame_size`.
+        """
+        if out is not None:
+            width, height = self.frame_size
+            if out.dtype != np.float32 or out.shape != (height, width) or not out.flags.c_contiguous:
+                raise ValueError(f"out must be a C-contiguous ({height}, {width}) float32 array, got {out.dtype} "
+                                 f"{out.shape}")
         units, coarse = self._stored(index)
+        if not coarse:
+            return _metres_table(self.depth_unit_m).take(units, out=out)
+        # Convert the few stored pixels, then upsample (the same frame, a quarter of the work).
         depth = depth_m_from_units(units, self.depth_unit_m)
-        if coarse:  # convert the few stored pixels, then upsample (the same frame, a quarter of the work)
-            depth = cv2.resize(depth, self.frame_size, interpolation=cv2.INTER_NEAREST_EXACT)
-        return depth
+        return cv2.resize(depth, self.frame_size, dst=out, interpolation=cv2.INTER_NEAREST_EXACT)
 
     def _stored(self, index: int) -> tuple[np.ndarray, bool]:
         """The record's PNG decoded, and whether it is a coarse grid to upsample."""

@@ -7,7 +7,12 @@ import pytest
 
 from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.depth_correction import DepthCorrection
-from pupil_plugin.core.marker_depth import MarkerDepthParams, check_depth_image, marker_corners_3d
+from pupil_plugin.core.marker_depth import (
+    MarkerDepthParams,
+    check_depth_image,
+    checked_marker_corners_3d,
+    marker_corners_3d,
+)
 
 SIZE_M = 0.056
 INTRINSICS = CameraIntrinsics.from_fov(1280, 720, 69.4, D=[0.1, -0.2, 0.0005, -0.0004, 0.09])
@@ -153,6 +158,9 @@ def test_inconsistent_depth_is_rejected_with_a_reason(fault, reason):
     assert not result.valid[0]
     assert reason in result.reasons[0], result.reasons[0]
     assert np.all(np.isnan(result.corners_camera_m[0]))
+    if fault == "tilted":  # the reason gives the angle between the depth plane and the marker
+        true_deg = np.degrees(np.arccos(normal @ unit([0.9, -0.6, -1.0])))
+        assert f"tilted {true_deg:.0f} deg" in result.reasons[0], (true_deg, result.reasons[0])
 
 
 def test_markers_off_the_image_or_with_bad_corners_are_rejected_alone():
@@ -171,6 +179,9 @@ def test_markers_off_the_image_or_with_bad_corners_are_rejected_alone():
 
 def test_no_markers():
     result = marker_corners_3d(np.zeros((720, 1280), np.float32), np.zeros((0, 4, 2)), PINHOLE, SIZE_M)
+    assert len(result) == 0 and result.corners_camera_m.shape == (0, 4, 3)
+    result = checked_marker_corners_3d(np.zeros((720, 1280), np.float32), np.zeros((0, 4, 2)), PINHOLE,
+                                       np.zeros(0), correction=DepthCorrection(), params=MarkerDepthParams())
     assert len(result) == 0 and result.corners_camera_m.shape == (0, 4, 3)
 
 
@@ -217,7 +228,8 @@ def _scene(intrinsics, rng):
 
 @pytest.mark.parametrize("intrinsics", [INTRINSICS, PINHOLE], ids=["distorted", "pinhole"])
 @pytest.mark.parametrize("hints", ["none", "undistorted", "normals"])
-def test_all_markers_at_once_equal_one_marker_at_a_time(intrinsics, hints):
+@pytest.mark.parametrize("entry", ["checking", "checked"])
+def test_all_markers_at_once_equal_one_marker_at_a_time(intrinsics, hints, entry):
     # The oracle: the same algorithm written marker by marker (least squares per iteration, medians by sorting,
     # each sample's ray undistorted by OpenCV, image normals by solvePnPGeneric), the benchmark's baseline.
     from benchmarks.bench_marker_depth import per_marker_corners_3d
@@ -230,7 +242,11 @@ def test_all_markers_at_once_equal_one_marker_at_a_time(intrinsics, hints):
     elif hints == "normals":
         normals[3] = np.nan  # unknown: checked against the image's normals
         kwargs["expected_normals_camera"] = normals
-    ours = marker_corners_3d(depth, pixels, intrinsics, sizes, **kwargs)
+    if entry == "checking":
+        ours = marker_corners_3d(depth, pixels, intrinsics, sizes, **kwargs)
+    else:  # the localizer's entry, for input it has checked
+        ours = checked_marker_corners_3d(depth, pixels, intrinsics, sizes, correction=DepthCorrection(),
+                                         params=MarkerDepthParams(), **kwargs)
     oracle = per_marker_corners_3d(depth, pixels, intrinsics, sizes, **kwargs)
     assert ours.reasons == oracle.reasons
     assert ours.valid.tolist() == oracle.valid.tolist()

@@ -32,7 +32,8 @@ from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.depth_correction import DepthCorrection
 from pupil_plugin.core.markers import quad_lattice
 
-__all__ = ["MarkerDepthParams", "MarkerCorners3D", "marker_corners_3d", "check_depth_image"]
+__all__ = ["MarkerDepthParams", "MarkerCorners3D", "marker_corners_3d", "checked_marker_corners_3d",
+           "check_depth_image"]
 
 _TUKEY_C = 4.685
 _IRLS_ITERATIONS = 3
@@ -176,6 +177,28 @@ def marker_corners_3d(depth_m, corners_px, intrinsics: CameraIntrinsics, marker_
         if not (np.all(np.isfinite(size)) and np.all(size > 0)):
             raise ValueError(f"marker sizes must be positive, got {np.asarray(marker_size_m).tolist()}")
         return _empty()
+    if undistorted_px is not None:
+        undistorted_px = np.asarray(undistorted_px, dtype=np.float64).reshape(n, 4, 2)
+    if expected_normals_camera is not None:
+        expected_normals_camera = np.asarray(expected_normals_camera, dtype=np.float64).reshape(n, 3)
+    return checked_marker_corners_3d(depth, corners, intrinsics, size, correction=correction, params=params,
+                                     undistorted_px=undistorted_px, expected_normals_camera=expected_normals_camera)
+
+
+def checked_marker_corners_3d(depth_m: np.ndarray, corners_px: np.ndarray, intrinsics: CameraIntrinsics,
+                              sizes_m: np.ndarray, *, correction: DepthCorrection, params: MarkerDepthParams,
+                              undistorted_px: np.ndarray | None = None,
+                              expected_normals_camera: np.ndarray | None = None) -> MarkerCorners3D:
+    """:func:`marker_corners_3d` for a caller that has checked its input (the localizer, per frame): nothing is
+    checked again.
+
+    ``depth_m`` a 2D float32/float64 image of the intrinsics' size; ``corners_px`` (N, 4, 2) float64 (NaN corners
+    are rejected markers, as there); ``sizes_m`` (N,) float64, positive and finite; ``undistorted_px``
+    (N, 4, 2) and ``expected_normals_camera`` (N, 3) float64 or None.
+    """
+    depth, corners, size, n = depth_m, corners_px, sizes_m, len(corners_px)
+    if n == 0:
+        return _empty()
     finite = None  # all
     if not math.isfinite(np.add.reduce(corners, axis=None)):
         finite = np.isfinite(corners).all(axis=(1, 2))
@@ -185,15 +208,14 @@ def marker_corners_3d(depth_m, corners_px, intrinsics: CameraIntrinsics, marker_
     plane, squared, cut, weights = fit.run()
     inliers = weights > 0
     n_inliers = np.add.reduce(inliers, axis=1)
-    inlier_fraction = n_inliers / np.maximum(fit.samples, 1)
+    inlier_fraction = n_inliers / (fit.samples if fit.every_sampled else np.maximum(fit.samples, 1))
     plane_rms = np.sqrt(np.add.reduce(np.where(inliers, squared, 0.0), axis=1) / np.maximum(n_inliers, 1))
 
     # --- corners on the plane -----------------------------------------------------------------------
     if undistorted_px is None:
         corner_rays = intrinsics.rays(corners.reshape(-1, 2)).reshape(n, 4, 3)
     else:
-        undistorted = np.asarray(undistorted_px, dtype=np.float64).reshape(n, 4, 2)
-        corner_rays = np.concatenate([(undistorted - lattice.principal_px) / lattice.focal_px, _ones(n)], axis=2)
+        corner_rays = np.concatenate([(undistorted_px - lattice.principal_px) / lattice.focal_px, _ones(n)], axis=2)
     corner_inv_z = np.matmul(corner_rays, plane[:, :, None])[..., 0]
     facing = corner_inv_z > 0
     corner_z = 1.0 / np.where(facing, corner_inv_z, np.inf)
@@ -202,7 +224,6 @@ def marker_corners_3d(depth_m, corners_px, intrinsics: CameraIntrinsics, marker_
     rms_limit = params.max_plane_rms_m[0] + params.max_plane_rms_m[1] * mean_z**2
     normals = plane / -np.maximum(np.sqrt(np.einsum("nd,nd->n", plane, plane)), 1e-12)[:, None]
     cosines = _normal_cosines(normals, corners, finite, intrinsics, size, undistorted_px, expected_normals_camera)
-    angle_deg = np.degrees(np.arccos(np.minimum(np.fmax(cosines, -1.0), 1.0)))  # NaN (nothing to compare): 180
     step = np.matmul(_SIDE_STEPS, points)
     sides = np.sqrt(np.einsum("nkd,nkd->nk", step, step)) @ _QUARTERS
 
@@ -213,7 +234,9 @@ def marker_corners_3d(depth_m, corners_px, intrinsics: CameraIntrinsics, marker_
     np.greater_equal(inlier_fraction, params.min_inlier_fraction, out=passed[2])
     np.logical_and.reduce(facing, axis=1, out=passed[3])
     np.less_equal(plane_rms, rms_limit, out=passed[4])
-    np.less_equal(angle_deg, params.max_normal_angle_deg, out=passed[5])
+    # The angle within the limit, as its cosine (NaN, nothing to compare with, fails); the angle itself only for
+    # the reason.
+    np.greater_equal(cosines, math.cos(math.radians(params.max_normal_angle_deg)), out=passed[5])
     np.less_equal(np.abs(sides / size - 1.0), params.max_size_error, out=passed[6])
     valid = np.logical_and.reduce(passed, axis=0)
     every = valid.all()
@@ -221,7 +244,7 @@ def marker_corners_3d(depth_m, corners_px, intrinsics: CameraIntrinsics, marker_
     if not every:
         for i in np.flatnonzero(~valid).tolist():
             reasons[i] = _reason(int(np.argmin(passed[:, i])), i, fit.samples, params.grid**2, inlier_fraction,
-                                 plane_rms, mean_z, rms_limit, angle_deg, sides, size)
+                                 plane_rms, mean_z, rms_limit, cosines, sides, size)
     sigma = _corner_depth_sigma(fit.normal_matrix(weights), cut, corner_rays, corner_z, mean_z)
     return MarkerCorners3D(
         corners_camera_m=points if every else np.where(valid[:, None, None], points, np.nan),
@@ -365,6 +388,7 @@ class _PlaneFit:
         # Sorted, a row's median sample is at a fixed index, and its last sample with depth must be finite.
         last = samples - 1
         self._none = None if last.min() >= 0 else samples == 0
+        self.every_sampled = self._none is None  # every marker has samples with depth
         if self._none is not None:
             last[self._none] = 0
         self._picks = _row_starts(n, s) + np.concatenate([last // 2, last])
@@ -377,13 +401,13 @@ class _PlaneFit:
         # Start from the median depth, a plane facing the camera: least squares would start wherever a patch of
         # background drags it and reweighting would not recover. The marker's own tilt spans a few centimetres,
         # within the first, wide Tukey window.
-        ordered = self._z_native.copy()
-        ordered.sort(axis=1)
         plane = np.zeros((len(self.samples), 3))
-        plane[:, 2] = 1.0 / np.maximum(self._median(ordered, check=False)[0], 1e-6)
+        plane[:, 2] = 1.0 / np.maximum(self._median(np.sort(self._z_native, axis=1), check=False)[0], 1e-6)
+        # That plane's depth along every ray is 1 / plane[:, 2] (its x and y terms are 0).
+        facing = 1.0 / plane[:, 2:]
         with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a plane never reach it
-            for _ in range(_IRLS_ITERATIONS):
-                weights = self._reweight(plane)[2]
+            for iteration in range(_IRLS_ITERATIONS):
+                weights = self._reweight(plane, facing if iteration == 0 else None)[2]
                 sums = np.matmul(self._features, weights[:, :, None])
                 plane = _each_or_nan(np.linalg.solve, self._normal_matrix(sums), sums[:, _RHS_ENTRIES])[..., 0]
             return (plane,) + self._reweight(plane)
@@ -411,26 +435,26 @@ class _PlaneFit:
             return picks[:n], None
         return picks[:n], math.isfinite(np.add.reduce(picks if self._none is None else picks[n:][~self._none]))
 
-    def _residuals(self, plane):
-        """(N, S) sample depth minus the plane's along the same ray, metres."""
+    def _residuals(self, plane, plane_z=None):
+        """(N, S) sample depth minus the plane's along the same ray, metres; ``plane_z`` (N, 1): the plane's depth,
+        where it is the same along every ray."""
+        if plane_z is not None:
+            return np.subtract(self._z, plane_z)
         residual = np.matmul(plane[:, None, :], self._features[:, :3])[:, 0]
         np.divide(1.0, residual, out=residual)
         np.subtract(self._z, residual, out=residual)
         return residual
 
-    def _reweight(self, plane):
-        """Squared residuals, Tukey's cut-off and weights (see ``run``) for a plane."""
-        squared = np.square(self._residuals(plane))
-        ordered = squared.copy()
-        ordered.sort(axis=1)
-        middle, finite = self._median(ordered)
+    def _reweight(self, plane, plane_z=None):
+        """Squared residuals, Tukey's cut-off and weights (see ``run``) for a plane (``plane_z``: see
+        ``_residuals``)."""
+        squared = np.square(self._residuals(plane, plane_z))
+        middle, finite = self._median(np.sort(squared, axis=1))
         if not finite:  # a sample with depth the plane does not reach counts as lying on it
             residual = self._residuals(plane)
             residual[~np.isfinite(residual)] = 0.0
             squared = np.where(self._has_depth, np.square(residual), np.inf)
-            ordered = squared.copy()
-            ordered.sort(axis=1)
-            middle = self._median(ordered)[0]
+            middle = self._median(np.sort(squared, axis=1))[0]
         # Tukey's biweight (1 - min(|r| / (c s), 1)²)² of the residuals r, with the scale s = 1.4826 median |r| but
         # at least the floor, times (c s)⁴, which changes no fit: (max((c s)² - r², 0))². fmax turns NaN into 0.
         cut = np.maximum((_TUKEY_C2 * 1.4826**2) * middle, _TUKEY_C2 * self._floor_m**2)  # (c s)²
@@ -463,7 +487,7 @@ def _normal_cosines(normals, corners, finite, intrinsics, size, undistorted_px, 
         cosines = np.full(n, np.nan)
         unknown = np.ones(n, bool) if finite is None else finite
     else:
-        expected = np.asarray(expected_normals_camera, dtype=np.float64).reshape(n, 3)
+        expected = expected_normals_camera
         cosines = np.einsum("nd,nd->n", normals, expected)
         unknown = None
         if not math.isfinite(np.add.reduce(cosines)):
@@ -472,13 +496,13 @@ def _normal_cosines(normals, corners, finite, intrinsics, size, undistorted_px, 
                 unknown &= finite
     if unknown is not None and unknown.any():
         undistorted = (intrinsics.undistort_pixels(corners[unknown].reshape(-1, 2)).reshape(-1, 4, 2)
-                       if undistorted_px is None else np.asarray(undistorted_px, dtype=np.float64)[unknown])
+                       if undistorted_px is None else undistorted_px[unknown])
         dots = np.einsum("nd,njd->nj", normals[unknown], _image_normals(undistorted, intrinsics, size[unknown]))
         cosines[unknown] = np.fmax(dots[:, 0], dots[:, 1])  # fmax: a NaN (no normal) beside a number loses
     return cosines
 
 
-def _reason(check, i, samples, grid_samples, inlier_fraction, plane_rms, mean_z, rms_limit, angle_deg, sides, size):
+def _reason(check, i, samples, grid_samples, inlier_fraction, plane_rms, mean_z, rms_limit, cosines, sides, size):
     """Why marker ``i`` failed check number ``check`` (in the order of ``marker_corners_3d``'s checks)."""
     if check == 0:
         return "corner pixels are not finite"
@@ -492,7 +516,9 @@ def _reason(check, i, samples, grid_samples, inlier_fraction, plane_rms, mean_z,
         return (f"depth too noisy: {plane_rms[i] * 1000:.1f} mm RMS off the plane at "
                 f"{mean_z[i]:.2f} m (limit {rms_limit[i] * 1000:.1f} mm)")
     if check == 5:
-        return f"depth plane tilted {angle_deg[i]:.0f} deg from the marker's image"
+        cosine = float(cosines[i])
+        angle_deg = 180.0 if math.isnan(cosine) else math.degrees(math.acos(min(max(cosine, -1.0), 1.0)))
+        return f"depth plane tilted {angle_deg:.0f} deg from the marker's image"
     return f"3D square is {sides[i] * 100:.1f} cm across, the marker {size[i] * 100:.1f} cm"
 
 

@@ -199,6 +199,7 @@ class _Profiles:
     offsets: np.ndarray  # (K,) across it, in units of the search length, -1 … 1
     before: np.ndarray  # (K,) offsets[k - 1] (NaN for k = 0)
     after: np.ndarray  # (K, K) bool: [j, k] = k > j
+    step: float  # offsets[1] - offsets[0]
 
 
 @functools.lru_cache(maxsize=16)
@@ -206,10 +207,13 @@ def _profiles(samples_per_side: int, steps: int) -> _Profiles:
     offsets = np.linspace(-1.0, 1.0, steps + 1)
     index = np.arange(steps + 1)
     profiles = _Profiles(np.linspace(0.15, 0.85, samples_per_side), offsets, np.concatenate([[np.nan], offsets[:-1]]),
-                         index > index[:, None])
-    for array in vars(profiles).values():
+                         index > index[:, None], float(offsets[1] - offsets[0]))
+    for array in (profiles.fractions, profiles.offsets, profiles.before, profiles.after):
         array.setflags(write=False)
     return profiles
+
+
+_BEFORE_AND_AT = np.array([-1, 0])  # a crossing's sample and the one before it
 
 
 def _sides(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -249,16 +253,16 @@ def _refine(image: np.ndarray, corners: np.ndarray, search: np.ndarray, samples_
     level2 = low + high.astype(np.int16)  # twice the half level
     # First crossing of the half level going outwards from the darkest sample: black border to white margin.
     darkest = (along == low[:, None]).argmax(axis=1)  # the first of the darkest
-    above = along >= ((level2 + 1) >> 1).astype(np.uint8)[:, None]
+    above = np.multiply(along, 2, dtype=np.int16) >= level2[:, None]  # v >= ceil(level2 / 2), as 2 v is even
     above &= grid.after[darkest]
     crossing = above.argmax(axis=1)  # 0: none (no sample up to the darkest is past it)
     ok = (crossing > 0) & (high - low >= min_contrast)
     i1 = np.maximum(crossing, 1)
-    at = np.arange(0, along.size, count) + i1  # into the flat (S·N·4, K) values
-    v0, v1 = along.ravel()[at - 1].astype(np.float64), along.ravel()[at].astype(np.float64)
+    # The samples before and at each crossing, from the flat (S·N·4, K) values.
+    v0, v1 = along.ravel()[(np.arange(0, along.size, count) + i1)[:, None] + _BEFORE_AND_AT].astype(np.float64).T
     # Where a crossing was found, v0 < half level <= v1: t lies in (0, 1]. Elsewhere t only has to be finite.
     t = (0.5 * level2 - v0) / np.maximum(v1 - v0, 1.0)
-    shift = (grid.before[i1] + t * (grid.offsets[1] - grid.offsets[0])).reshape(per_side, n, 4) * search[:, None]
+    shift = (grid.before[i1] + t * grid.step).reshape(per_side, n, 4) * search[:, None]
     edges = centres + outward[:, None] * shift  # (2, S, N, 4)
     lines, fitted = _fit_lines(edges.reshape(2, per_side, -1), ok.reshape(per_side, -1))
     lines = lines.reshape(n, 4, 3)
@@ -590,7 +594,8 @@ def _verify(image: np.ndarray, ids: np.ndarray, corners: np.ndarray, book: _Code
     """:func:`verify_markers` on (N ≥ 1,) int64 ids and (N, 4, 2) finite float64 corners."""
     n = len(ids)
     known = ids.view(np.uint64) < len(book.white)  # negative ids wrap around to huge ones
-    if not known.all():
+    all_known = known.all()
+    if not all_known:
         ids = np.where(known, ids, 0)
     points = (quad_lattice(book.cells) @ corners).transpose(2, 0, 1).astype(np.float32, order="C")  # (2, N, C²)
     values = _samples(image, points[0].reshape(1, -1), points[1].reshape(1, -1), cv2.BORDER_CONSTANT).reshape(n, -1)
@@ -599,8 +604,9 @@ def _verify(image: np.ndarray, ids: np.ndarray, corners: np.ndarray, book: _Code
     white_sum = (values * expected).sum(axis=1)
     counts = book.counts[ids]
     white, black = white_sum / counts[:, 0], (values.sum(axis=1) - white_sum) / counts[:, 1]
-    errors = np.count_nonzero((values > 0.5 * (white + black)[:, None]) != expected, axis=1)
-    return known & (white - black >= min_contrast) & (errors <= max_bit_errors)
+    errors = np.add.reduce((values > 0.5 * (white + black)[:, None]) != expected, axis=1)
+    good = (white - black >= min_contrast) & (errors <= max_bit_errors)
+    return good if all_known else known & good
 
 
 @functools.lru_cache(maxsize=16)

@@ -11,7 +11,7 @@ where there is one, so it never touches a disk):
 - child → parent, per world frame: ``("frames", events, world)``: the eye-openness events since the previous frame
   (small, pickled) and ``world = (t, slot, has_depth, arrays)``: the frame's gray image and depth are in ``slot``,
   or in ``arrays`` when they do not fit one; then ``("end", events, notes, times)`` or ``("error", exception)``.
-- parent → child: the number of a slot the parent is done with.
+- parent → child: the numbers of slots the parent is done with.
 
 The parent yields each frame as read-only views into its slot. A slot goes back to the child only when the last
 view of it is gone (a finalizer on the slot's array, which numpy keeps as the base of every view), so a consumer
@@ -54,6 +54,8 @@ _ALIGN = 64
 _MAX_PENDING = 256
 #: How often the parent, waiting for a frame, hands back freed slots and checks that the child is alive.
 _POLL_S = 0.05
+#: Freed slots the parent gathers before it hands them back while frames keep coming.
+_HAND_BACK_BATCH = 3
 #: A child that sends nothing for this long is taken for hung (one frame takes milliseconds).
 _SILENCE_TIMEOUT_S = 120.0
 _SHM_DIR = Path("/dev/shm")
@@ -146,6 +148,7 @@ class DecodeProcess:
         self._buffer = memoryview(self._ring)
         self._views_out: set[int] = set()
         self._freed: list[int] = []  # appended by finalizers, on whatever thread drops a frame
+        self._to_send: list[int] = []  # freed, not yet handed back
         self._frames = 0
 
     def events(self) -> Iterator[tuple[float, int, object]]:
@@ -189,9 +192,15 @@ class DecodeProcess:
     def _receive(self):
         """The child's next message, or None when it died or went silent (noted)."""
         waited_s = 0.0
+        self._collect_freed()
+        batch_full = len(self._to_send) >= _HAND_BACK_BATCH
         while True:
-            self._hand_back_freed()
             try:
+                # Each hand-back wakes the child: slots go back in batches while its frames keep coming, and all at
+                # once when none is waiting (it may be waiting for them).
+                if batch_full or not self._conn.poll(0):
+                    self._send_freed()
+                batch_full = True
                 if self._conn.poll(_POLL_S):
                     return self._conn.recv()
                 if self._process.poll() is not None and not self._conn.poll(0):  # its last words may be in flight
@@ -208,14 +217,17 @@ class DecodeProcess:
                    f"that point, and the replay ends there")
         return None
 
-    def _hand_back_freed(self) -> None:
+    def _collect_freed(self) -> None:
         while self._freed:
             slot = self._freed.pop()
             self._views_out.discard(slot)
-            try:
-                self._conn.send(slot)
-            except OSError:  # the child is gone; _receive says so
-                return
+            self._to_send.append(slot)
+
+    def _send_freed(self) -> None:
+        self._collect_freed()
+        if self._to_send:
+            self._conn.send(self._to_send)  # OSError when the child is gone: _receive says so
+            self._to_send = []
 
     def _arrays(self, slot: int, has_depth: bool):
         """Read-only views of ``slot`` (or copies, when the consumer keeps too many frames)."""
@@ -226,7 +238,7 @@ class DecodeProcess:
         if has_depth:
             depth_m = flat[self._depth_offset:self._depth_offset + 4 * width * height].view(np.float32)
             depth_m = depth_m.reshape(height, width)
-        self._hand_back_freed()
+        self._collect_freed()
         if len(self._views_out) >= SLOTS - 1:
             gray, depth_m = gray.copy(), None if depth_m is None else depth_m.copy()
             self._freed.append(slot)
@@ -319,7 +331,8 @@ class _ChildSlots:
     def _receive(self, conn) -> None:
         try:
             while True:
-                self._free.put(conn.recv())
+                for slot in conn.recv():
+                    self._free.put(slot)
         except (EOFError, OSError):
             self._free.put(None)  # the parent is gone: whoever waits for a slot stops
 

@@ -5,9 +5,11 @@ holds it for most of each frame, so a decoder back from C waits for it. On the 6
 threads reached 4.4–4.8× real time with the pipeline measured at 5.4–6.4 ms per frame beside them against 3.9 ms
 alone (``benchmarks/bench_replay.py``). A child process has a GIL of its own.
 
-What crosses over (one duplex pipe, and a file of ``SLOTS`` frame slots mapped by both processes — in ``/dev/shm``
-where there is one, so it never touches a disk):
+The child is a fresh interpreter (``python -m pupil_plugin.replay_decoder FD``) holding one end of a socket pair.
+What crosses over (the socket, and a file of ``SLOTS`` frame slots mapped by both processes — in ``/dev/shm`` where
+there is one, so it never touches a disk):
 
+- parent → child, first: the file, the number of slots and the :class:`DecodeSpec`;
 - child → parent, per world frame: ``("frames", events, world)``: the eye-openness events since the previous frame
   (small, pickled) and ``world = (t, slot, has_depth, arrays)``: the frame's gray image and depth are in ``slot``,
   or in ``arrays`` when they do not fit one; then ``("end", events, notes, times)`` or ``("error", exception)``.
@@ -38,12 +40,14 @@ import threading
 import time
 import traceback
 import weakref
-from multiprocessing.connection import Connection
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
+
+from pupil_plugin.core.pipeline import WorldFrame
 
 __all__ = ["SLOTS", "DecodeSpec", "DecodeProcess"]
 
@@ -63,7 +67,7 @@ _SHM_DIR = Path("/dev/shm")
 
 @dataclass(frozen=True)
 class DecodeSpec:
-    """What the child decodes (picklable: it is the child's only argument besides the pipe and the file).
+    """What the child decodes (picklable: the parent sends it over).
 
     ``frame_size`` is the world video's (width, height) as its header says; ``eye_ids`` the eye videos to turn into
     openness (empty: none, e.g. the openness is recorded); ``openness_params`` an ``OpennessParams``.
@@ -153,8 +157,7 @@ class DecodeProcess:
 
     def events(self) -> Iterator[tuple[float, int, object]]:
         """``(t_pupil_s, kind, item)`` of the world frames and eye-openness samples, in time order."""
-        from pupil_plugin.core.pipeline import WorldFrame
-        from pupil_plugin.replay import WORLD
+        from pupil_plugin.replay import WORLD  # not at the top: pupil_plugin.replay imports this module
 
         intrinsics: dict = {}
         tick = time.perf_counter()

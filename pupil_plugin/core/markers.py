@@ -909,7 +909,7 @@ class TrackingMarkerDetector:
         centres = detections.corners_px.sum(axis=1) / 4  # the mean, without np.mean's overhead
         missing = state.age < self.params.memory_frames
         if len(centres) and missing.any():
-            missing &= ~_near(state.centres_px, centres, _extent(detections.corners_px))
+            missing = self._not_found_again(missing, detections, centres)
         if not missing.any():  # the usual frame: every marker remembered was found again
             state.ids, state.corners_px = detections.ids.copy(), detections.corners_px.copy()
             state.centres_px, state.age = centres, np.zeros(len(centres), np.int64)
@@ -919,6 +919,33 @@ class TrackingMarkerDetector:
         state.centres_px = np.concatenate([centres, state.centres_px[missing]])
         state.age = np.concatenate([np.zeros(len(centres), np.int64), state.age[missing] + 1])
         return detections
+
+    def _not_found_again(self, candidates: np.ndarray, detections: MarkerDetections, centres: np.ndarray) -> np.ndarray:
+        """Which remembered markers among ``candidates`` (bool, over the state) no detection lies near (see
+        :func:`_near`).
+
+        Usually a remembered marker's detection is the one with its id: that pair is tried first, in Python floats
+        with :func:`_near`'s arithmetic (the dozen numpy calls of the all-pairs test cost more than the loop); only
+        the markers it does not settle go through the all-pairs test."""
+        state = self._state
+        index = {i: k for k, i in enumerate(detections.ids.tolist())}
+        extents = _extent(detections.corners_px)
+        centre_list, extent_list = centres.tolist(), extents.tolist()
+        unsettled = []
+        for m, (i, (x, y), candidate) in enumerate(zip(state.ids.tolist(), state.centres_px.tolist(),
+                                                          candidates.tolist())):
+            if not candidate:
+                continue
+            k = index.get(i)
+            if k is not None:
+                dx, dy = x - centre_list[k][0], y - centre_list[k][1]
+                if math.sqrt(dx * dx + dy * dy) < 0.5 * extent_list[k]:
+                    continue
+            unsettled.append(m)
+        missing = np.zeros(len(candidates), bool)
+        if unsettled:
+            missing[unsettled] = ~_near(state.centres_px[unsettled], centres, extents)
+        return missing
 
 
 def _near_any(quads: np.ndarray, others: np.ndarray) -> np.ndarray:

@@ -322,6 +322,37 @@ def test_discovery_finds_an_unpredicted_marker_within_one_cycle():
     assert all(9 in tracker.detect(image).ids for _ in range(3))
 
 
+
+def test_a_remembered_marker_counts_as_found_again_when_any_detection_lies_near_it():
+    """Memory: a remembered marker is found again when some detection's centre lies within half that detection's
+    extent of its centre, whatever the detection's id (the tracker tries the same id first; plain loops here)."""
+    rng = np.random.default_rng(11)
+    tracker = TrackingMarkerDetector(intrinsics_for((960, 540)))
+    unit = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    outcomes = set()
+    for _ in range(200):
+        m, n = rng.integers(1, 7, 2)
+        remembered_ids, remembered_centres = rng.integers(0, 5, m), rng.uniform(0, 400, (m, 2))
+        ids, centres = rng.integers(0, 5, n), rng.uniform(0, 400, (n, 2))
+        for k in range(n):  # most detections sit by a remembered marker, of its id or of another
+            if rng.random() < 0.7:
+                j = rng.integers(m)
+                centres[k] = remembered_centres[j] + rng.normal(0, 8, 2)
+                ids[k] = remembered_ids[j] if rng.random() < 0.6 else ids[k]
+        corners = centres[:, None] + unit * rng.uniform(4, 30, (n, 1, 1))
+        detections = MarkerDetections(ids, corners, corners.copy())
+        candidates = rng.random(m) < 0.8
+        tracker._state.ids, tracker._state.centres_px = remembered_ids, remembered_centres
+        missing = tracker._not_found_again(candidates, detections, corners.sum(axis=1) / 4)
+        extents = [float((q.max(axis=0) - q.min(axis=0)).max()) for q in corners]
+        for j in range(m):
+            near = [np.hypot(*(remembered_centres[j] - centres[k])) < 0.5 * extents[k] for k in range(n)]
+            assert missing[j] == (candidates[j] and not any(near))
+            same_id = [near[k] for k in range(n) if ids[k] == remembered_ids[j]]
+            outcomes.add((bool(candidates[j]), any(same_id), any(near)))
+    # Every case came up: not a candidate; settled by its own id; by another id only; by none.
+    assert {(False, False, False), (True, True, True), (True, False, True), (True, False, False)} <= outcomes
+
 def test_tracking_checks_the_image():
     tracker = TrackingMarkerDetector(intrinsics_for((320, 240)))
     with pytest.raises(ValueError):

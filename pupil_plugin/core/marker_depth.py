@@ -253,7 +253,7 @@ def checked_marker_corners_3d(depth_m: np.ndarray, corners_px: np.ndarray, intri
         corner_depth_sigma_m=sigma if every else np.where(valid[:, None], sigma, np.nan),
         plane_rms_m=plane_rms,
         normals_camera=normals,
-        samples=fit.samples.astype(np.int64),
+        samples=fit.samples.astype(np.int64, copy=False),
     )
 
 

@@ -303,6 +303,7 @@ def test_verify_markers_checks_identity_and_orientation():
                                                           corners + 30, np.full((4, 2), np.nan)]), codes)
     assert ok.tolist() == [True, False, False, False, False]
     assert not verify_markers(image, [99], corners[None], codes)[0]  # not in the dictionary
+    assert verify_markers(image, [-1, 4, 50], np.array([corners] * 3), codes).tolist() == [False, True, False]
     assert verify_markers(np.repeat(image[..., None], 3, axis=2), [4], corners[None], codes)[0]  # BGR too
 
 

@@ -581,6 +581,7 @@ class _Codebook:
     cells: int
     white: np.ndarray  # (K, cells²) bool, row by row
     counts: np.ndarray  # (K, 2) float64: white cells, black cells
+    _rows: dict = field(default_factory=dict, compare=False, repr=False)  # see rows()
 
     @classmethod
     def of(cls, codes: np.ndarray) -> "_Codebook":
@@ -588,23 +589,38 @@ class _Codebook:
         count = white.sum(axis=1)
         return cls(codes.shape[1], white, np.column_stack([count, white.shape[1] - count]).astype(np.float64))
 
+    def rows(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The white cells (N, cells²) bool, black cells and counts (N, 2) of known ids (N,) int64, read-only: a
+        tracker asks for the same ids frame after frame."""
+        key = ids.tobytes()
+        rows = self._rows.get(key)
+        if rows is None:
+            if len(self._rows) >= 64:
+                self._rows.clear()
+            white = self.white[ids]
+            rows = (white, ~white, self.counts[ids])
+            for array in rows:
+                array.setflags(write=False)
+            self._rows[key] = rows
+        return rows
+
 
 def _verify(image: np.ndarray, ids: np.ndarray, corners: np.ndarray, book: _Codebook, min_contrast: float,
             max_bit_errors: int) -> np.ndarray:
     """:func:`verify_markers` on (N ≥ 1,) int64 ids and (N, 4, 2) finite float64 corners."""
     n = len(ids)
-    known = ids.view(np.uint64) < len(book.white)  # negative ids wrap around to huge ones
-    all_known = known.all()
+    id_list = ids.tolist()
+    all_known = min(id_list) >= 0 and max(id_list) < len(book.white)
     if not all_known:
+        known = ids.view(np.uint64) < len(book.white)  # negative ids wrap around to huge ones
         ids = np.where(known, ids, 0)
     points = (quad_lattice(book.cells) @ corners).transpose(2, 0, 1).astype(np.float32, order="C")  # (2, N, C²)
     values = _samples(image, points[0].reshape(1, -1), points[1].reshape(1, -1), cv2.BORDER_CONSTANT).reshape(n, -1)
-    expected = book.white[ids]
+    white_cells, black_cells, counts = book.rows(ids)
     # Sums of grey levels are integers: exact in any order.
-    white_sum = (values * expected).sum(axis=1)
-    counts = book.counts[ids]
-    white, black = white_sum / counts[:, 0], (values.sum(axis=1) - white_sum) / counts[:, 1]
-    errors = np.add.reduce((values > 0.5 * (white + black)[:, None]) != expected, axis=1)
+    white = np.add.reduce(values, axis=1, where=white_cells) / counts[:, 0]
+    black = np.add.reduce(values, axis=1, where=black_cells) / counts[:, 1]
+    errors = np.add.reduce((values > 0.5 * (white + black)[:, None]) != white_cells, axis=1)
     good = (white - black >= min_contrast) & (errors <= max_bit_errors)
     return good if all_known else known & good
 

@@ -345,6 +345,7 @@ def test_a_remembered_marker_counts_as_found_again_when_any_detection_lies_near_
         candidates = rng.random(m) < 0.8
         tracker._state.ids, tracker._state.centres_px = remembered_ids, remembered_centres
         missing = tracker._not_found_again(candidates, detections, corners.sum(axis=1) / 4)
+        missing = np.zeros(m, bool) if missing is None else missing
         extents = [float((q.max(axis=0) - q.min(axis=0)).max()) for q in corners]
         for j in range(m):
             near = [np.hypot(*(remembered_centres[j] - centres[k])) < 0.5 * extents[k] for k in range(n)]

@@ -225,10 +225,10 @@ def _sides(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _refine(image: np.ndarray, corners: np.ndarray, search: np.ndarray, samples_per_side: int,
-            min_contrast: float, sides=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            min_contrast: float, sides=None, longest: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`refine_corners` on (N ≥ 1, 4, 2) float64 corners and (N,) float64 ``search``; ``sides`` is
-    :func:`_sides` of the corners if the caller has it. Also returns how far each refined corner is from its
-    input (N, 4) (NaN where the edges do not meet).
+    :func:`_sides` of the corners and ``longest`` the largest search if the caller has them. Also returns how far
+    each refined corner is from its input (N, 4) (NaN where the edges do not meet).
 
     It runs on every tracked marker of every frame, so it is written for few numpy calls on few arrays: x and y
     stacked on the first axis, profiles ordered (place along the side, marker, side) so that the line fits reduce
@@ -239,9 +239,12 @@ def _refine(image: np.ndarray, corners: np.ndarray, search: np.ndarray, samples_
     xy, side, length = _sides(corners) if sides is None else sides
     # Image y points down: a clockwise quad has positive area, Σ x dy - Σ y dx > 0, and outward normals (dy, -dx).
     area = (xy * side[::-1]).sum(axis=2)
-    signed_length = np.where(area[0] > area[1], 1.0, -1.0)[:, None] * np.maximum(length, 1e-9)
+    clockwise = area[0] > area[1]
+    signed_length = np.maximum(length, 1e-9)
+    if not clockwise.all():
+        signed_length *= np.where(clockwise, 1.0, -1.0)[:, None]
     outward = side[::-1] / (signed_length * _FLIP_Y[:, None, None])  # (2, N, 4) unit normals
-    steps = 2 * max(5, math.ceil(2 * float(search.max())))
+    steps = 2 * max(5, math.ceil(2 * (float(search.max()) if longest is None else longest)))
     count = steps + 1
     grid = _profiles(per_side, steps)
     centres = xy[:, None] + side[:, None] * grid.fractions[:, None, None]  # (2, S, N, 4): where profiles cross
@@ -793,7 +796,7 @@ class TrackingMarkerDetector:
             return self._remember(self._full_frame(image))
         self._state.frames += 1
         found_ids, found_corners, lost = self._track(image, ids, corners)
-        if lost.any():
+        if lost is not None:
             search = lost & self._search_due(ids)
             if search.any():
                 boxes = regions_around(corners[search], self.intrinsics.size, padding_px=self.params.padding_px,
@@ -852,14 +855,16 @@ class TrackingMarkerDetector:
     def _track(self, image, ids, corners):
         sides = _sides(corners)
         cells, cap = self._cells, self.params.track_search_px
-        search = np.array([min(max(0.9 * (side / cells), 1.5), cap) for side in sides[2].min(axis=1).tolist()])
-        tracked, ok, moved = _refine(image, corners, search, 6, 20.0, sides)
+        search = [min(max(0.9 * (side / cells), 1.5), cap) for side in sides[2].min(axis=1).tolist()]
+        tracked, ok, moved = _refine(image, corners, np.array(search), 6, 20.0, sides, max(search))
         # Profiles taken across a badly predicted edge measure it less well: measure again where it moved.
         again = ok & (moved.max(axis=1) > 1.0)
         if again.any():
             tracked[again], ok[again], _ = _refine(image, tracked[again], np.full(np.count_nonzero(again), 2.5), 6,
                                                    20.0)
         verified = ok & _verify(image, ids, tracked, self._codebook, 30.0, 0)
+        if verified.all():  # the usual frame; the ids may be the caller's array
+            return ids.copy(), tracked, None
         return ids[verified], tracked[verified], ~verified
 
     def _detect(self, image: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -901,7 +906,7 @@ class TrackingMarkerDetector:
         crop = to_gray(image[y0:y1, x0:x1])
         crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else crop.copy()
         # Markers already found are painted over: the detector would only find them again.
-        centres = corners.mean(axis=1, keepdims=True)
+        centres = corners.sum(axis=1, keepdims=True) / 4  # the mean, without np.mean's overhead
         grown = np.rint((centres + 1.3 * (corners - centres) - (x0, y0) + 0.5) * scale - 0.5).astype(np.int32)
         inside = (grown.max(axis=1) >= 0).all(axis=1) & (grown.min(axis=1) < crop.shape[::-1]).all(axis=1)
         for quad in grown[inside]:
@@ -926,7 +931,7 @@ class TrackingMarkerDetector:
         missing = state.age < self.params.memory_frames
         if len(centres) and missing.any():
             missing = self._not_found_again(missing, detections, centres)
-        if not missing.any():  # the usual frame: every marker remembered was found again
+        if missing is None or not missing.any():  # the usual frame: every marker remembered was found again
             state.ids, state.corners_px = detections.ids.copy(), detections.corners_px.copy()
             state.centres_px, state.age = centres, np.zeros(len(centres), np.int64)
             return detections
@@ -936,9 +941,10 @@ class TrackingMarkerDetector:
         state.age = np.concatenate([np.zeros(len(centres), np.int64), state.age[missing] + 1])
         return detections
 
-    def _not_found_again(self, candidates: np.ndarray, detections: MarkerDetections, centres: np.ndarray) -> np.ndarray:
+    def _not_found_again(self, candidates: np.ndarray, detections: MarkerDetections,
+                         centres: np.ndarray) -> np.ndarray | None:
         """Which remembered markers among ``candidates`` (bool, over the state) no detection lies near (see
-        :func:`_near`).
+        :func:`_near`); None if there is none.
 
         Usually a remembered marker's detection is the one with its id: that pair is tried first, in Python floats
         with :func:`_near`'s arithmetic (the dozen numpy calls of the all-pairs test cost more than the loop); only
@@ -958,9 +964,10 @@ class TrackingMarkerDetector:
                 if math.sqrt(dx * dx + dy * dy) < 0.5 * extent_list[k]:
                     continue
             unsettled.append(m)
+        if not unsettled:
+            return None
         missing = np.zeros(len(candidates), bool)
-        if unsettled:
-            missing[unsettled] = ~_near(state.centres_px[unsettled], centres, extents)
+        missing[unsettled] = ~_near(state.centres_px[unsettled], centres, extents)
         return missing
 
 
@@ -968,7 +975,7 @@ def _near_any(quads: np.ndarray, others: np.ndarray) -> np.ndarray:
     """For each quad, does its centre lie within half a side of the centre of one of ``others``?"""
     if len(quads) == 0 or len(others) == 0:
         return np.zeros(len(quads), bool)
-    return _near(quads.mean(axis=1), others.mean(axis=1), _extent(others))
+    return _near(quads.sum(axis=1) / 4, others.sum(axis=1) / 4, _extent(others))
 
 
 def _extent(quads: np.ndarray) -> np.ndarray:

@@ -301,3 +301,29 @@ def test_expected_markers_are_the_map_projected_at_the_predicted_pose(frames):
     for marker_id, marker_pixels in zip(ids.tolist(), pixels):
         np.testing.assert_allclose(marker_pixels, truth[marker_id], atol=1e-9)
     np.testing.assert_allclose(normals, localizer.marker_map.normals_world @ T_camera_world[:3, :3].T, atol=1e-15)
+
+
+def test_the_pose_does_not_depend_on_the_order_of_the_detections(frames):
+    # The localizer keeps the map rows of each detection order it has seen: frames whose detections come in
+    # another order each time must be solved from their own rows (the same pose to rounding, depth row for row).
+    localizer = HeadsetLocalizer(WORKSPACE, INTRINSICS)
+    reference = HeadsetLocalizer(WORKSPACE, INTRINSICS)
+    detect = localizer.detector.detect
+    seed = [0]
+
+    def reordered(*args):
+        detections = detect(*args)
+        return detections.select(np.random.default_rng(seed[0] % 2).permutation(len(detections)))
+
+    localizer.detector.detect = reordered
+    for i, frame in enumerate(frames + frames[::-1]):
+        seed[0] = i
+        ours = localizer.update(frame.bgr, frame.depth_m, i / 30)
+        theirs = reference.update(frame.bgr, frame.depth_m, i / 30)
+        assert ours and theirs
+        ids, reference_ids = ours.detections.ids.tolist(), theirs.detections.ids.tolist()
+        assert ids != reference_ids and sorted(ids) == sorted(reference_ids)
+        rows = [reference_ids.index(marker_id) for marker_id in ids]
+        np.testing.assert_allclose(ours.corners_camera_m, theirs.corners_camera_m[rows], rtol=0, atol=1e-9)
+        assert sorted(ours.markers_used) == sorted(theirs.markers_used)
+        np.testing.assert_allclose(ours.T_world_camera, theirs.T_world_camera, rtol=0, atol=1e-9)

@@ -327,6 +327,11 @@ class HeadsetLocalizer:
         normals_h = np.concatenate((marker_map.normals_world, np.zeros((len(corners), 1))), axis=1)
         self._corners_normals_world = np.concatenate((self._corners_world_h.reshape(-1, 4), normals_h)).T.copy()
         self._corner_columns = np.arange(4 * len(corners)).reshape(-1, 4)  # each marker's columns there
+        # The ids and corner columns of the markers in view, by the markers in view: the set changes rarely.
+        self._in_view: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray]] = {}
+        # Map rows (N,), homogeneous world corners (N, 4, 4) and sizes (N,) of detections that are distinct map
+        # markers, by their ids in detection order (read-only: every frame with those ids shares them).
+        self._map_rows: dict[tuple[int, ...], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         # Each map marker's normal n (out of its face) and n · c for its centre c, world frame: facing tests in
         # Python floats, cheaper than numpy calls for a few dozen markers.
         offsets = np.einsum("nd,nd->n", marker_map.normals_world, corners.mean(axis=1))
@@ -409,17 +414,24 @@ class HeadsetLocalizer:
             return NoEstimate("no markers detected", t, (), detections)
         ids = detections.ids
         id_list = ids.tolist()
-        if 0 <= min(id_list) and max(id_list) < len(self._index_of_id):
+        rejected: list[tuple[int, str]] = []
+        rows = None  # None: every detection is a distinct map marker (the usual frame)
+        # The usual frame finds the ids of the last frames again, in the same order: their map rows, corners and
+        # sizes are those of then.
+        known = self._map_rows.get(tuple(id_list))
+        if known is not None:
+            index, world_h, marker_sizes = known
+            duplicated, index_list = (), None
+        elif 0 <= min(id_list) and max(id_list) < len(self._index_of_id):
             index = self._index_of_id[ids]
             index_list = index.tolist()
         else:
             find = self.marker_map._index.get
             index_list = [find(i, -1) for i in id_list]
             index = np.array(index_list, dtype=np.int64)
-        duplicated = _duplicates(id_list) if len(set(id_list)) < n else ()
-        rejected: list[tuple[int, str]] = []
-        rows = None  # None: every detection is a distinct map marker (the usual frame)
-        if duplicated or -1 in index_list:
+        if known is None:
+            duplicated = _duplicates(id_list) if len(set(id_list)) < n else ()
+        if known is None and (duplicated or -1 in index_list):
             for marker_id, k in zip(id_list, index_list):
                 if marker_id in duplicated:
                     rejected.append((marker_id, "id seen more than once in the frame"))
@@ -429,10 +441,17 @@ class HeadsetLocalizer:
             if len(rows) == 0:
                 return NoEstimate(f"no usable map markers among {n} detected", t, tuple(rejected), detections)
         if rows is None:
-            pixels, marker_ids, used_index = detections.undistorted_px, ids, index
+            pixels, marker_ids = detections.undistorted_px, ids
+            if known is None:
+                world_h, marker_sizes = self._corners_world_h.take(index, axis=0), self.marker_map.sizes_m.take(index)
+                if len(self._map_rows) >= 64:
+                    self._map_rows.clear()
+                for array in (index, world_h, marker_sizes):
+                    array.setflags(write=False)
+                self._map_rows[tuple(id_list)] = (index, world_h, marker_sizes)
         else:
-            pixels, marker_ids, used_index = detections.undistorted_px[rows], ids[rows], index[rows]
-        world_h = self._corners_world_h.take(used_index, axis=0)
+            pixels, marker_ids = detections.undistorted_px[rows], ids[rows]
+            world_h = self._corners_world_h.take(index[rows], axis=0)
 
         depth = None
         if depth_m is None:
@@ -441,7 +460,7 @@ class HeadsetLocalizer:
             pnp = self.params.method == "pnp"
             if rows is None and not pnp:  # every detection a distinct map marker: all are measured
                 measured = None
-                sizes = self.marker_map.sizes_m.take(index)
+                sizes = marker_sizes
                 corners_px, undistorted_px = detections.corners_px, detections.undistorted_px
                 expected_normals = None if normals_camera is None else normals_camera.take(index, axis=0)
             else:
@@ -554,7 +573,13 @@ class HeadsetLocalizer:
         if len(keep) == len(self._facing):
             ids = self.marker_map.ids.copy()
         elif keep:
-            ids, corners = self.marker_map.ids.take(keep), corners.take(self._corner_columns[keep].ravel(), axis=1)
+            key = tuple(keep)
+            in_view = self._in_view.get(key)
+            if in_view is None:
+                if len(self._in_view) >= 64:
+                    self._in_view.clear()
+                in_view = self._in_view[key] = (self.marker_map.ids.take(keep), self._corner_columns[keep].ravel())
+            ids, corners = in_view[0].copy(), corners.take(in_view[1], axis=1)
         else:
             return np.zeros(0, np.int64), np.zeros((0, 4, 2)), normals
         pixels = self._camera.project(corners)  # (4M, 2)

@@ -1,7 +1,10 @@
-"""Depth recording format: size and write / read speed of ours (16-bit PNG records in ``depth.pldata``) against
-the candidates it was chosen over, measured in the same run on the same synthetic D435-like frames.
+"""Depth recording format: size and write / read speed of ours (zstd16 records in ``depth.pldata``: one Zstandard
+frame per depth frame) against the candidates it was chosen over, measured in the same run on the same synthetic
+D435-like frames.
 
 Run: ``python -m benchmarks.bench_depth_format`` (about 20 s). Baselines:
+
+- ``png16``: 16-bit PNG records, the format before zstd16 (and the one a writer without zstandard still uses);
 
 - ``raw``: uncompressed uint16 appended to one file (the naive recorder: fastest possible write, largest file);
 - ``ffv1``: lossless FFV1 16-bit grey video through OpenCV (smaller, but no frame-exact fast seek in OpenCV).
@@ -56,18 +59,23 @@ def _timed(fn, items) -> tuple[list[float], list[float]]:
     return wall, cpu
 
 
-def bench_ours(folder: Path, frames, order) -> dict:
+def bench_ours(folder: Path, frames, order, depth_format: str = "zstd16") -> dict:
     height, width = frames[0].shape
-    writer = DepthWriter(folder, frame_size=(width, height))
+    writer = DepthWriter(folder, frame_size=(width, height), depth_format=depth_format)
     stamps = iter(np.arange(len(frames)) / 30.0)
     wall, cpu = _timed(lambda f: writer.write_units(f, next(stamps)), frames)
     writer.close()
     size = os.path.getsize(writer.path)
     with DepthReader(folder) as reader:
         read_wall, _ = _timed(reader.units, order)
+        depth_wall, _ = _timed(reader.depth_m, order)
         exact = all(np.array_equal(reader.units(i), frames[i]) for i in range(len(frames)))
     return {"write": _stats_ms(wall), "write_cpu": _stats_ms(cpu), "random_read": _stats_ms(read_wall),
-            "bytes_per_frame": size / len(frames), "bit_exact": exact}
+            "random_read_metres": _stats_ms(depth_wall), "bytes_per_frame": size / len(frames), "bit_exact": exact}
+
+
+def bench_png16(folder: Path, frames, order) -> dict:
+    return bench_ours(folder, frames, order, "png16")
 
 
 def bench_raw(folder: Path, frames, order) -> dict:
@@ -114,13 +122,14 @@ def main(argv=None) -> dict:
         order = rng.permutation(n)
         raw_bytes = width * height * 2
         case = {}
-        for name, bench in (("ours_png16", bench_ours), ("raw", bench_raw), ("ffv1", bench_ffv1)):
+        for name, bench in (("ours_zstd16", bench_ours), ("png16", bench_png16), ("raw", bench_raw),
+                            ("ffv1", bench_ffv1)):
             with tempfile.TemporaryDirectory() as folder:
                 case[name] = bench(Path(folder), frames, order)
                 if "bytes_per_frame" in case[name]:
                     case[name]["size_vs_raw"] = round(case[name]["bytes_per_frame"] / raw_bytes, 3)
-        ours = case["ours_png16"]
-        for base in ("raw", "ffv1"):
+        ours = case["ours_zstd16"]
+        for base in ("png16", "raw", "ffv1"):
             if "write" in case[base]:
                 case[f"ratio_ours_over_{base}"] = {
                     "write_median": round(ours["write"]["median_ms"] / case[base]["write"]["median_ms"], 2),
@@ -130,7 +139,7 @@ def main(argv=None) -> dict:
                 }
         results[f"{width}x{height}"] = case
     print(json.dumps(results, indent=2))
-    budget = results["848x480"]["ours_png16"]["write_cpu"]["p95_ms"]
+    budget = results["848x480"]["ours_zstd16"]["write_cpu"]["p95_ms"]
     print(f"ours at 848x480: p95 write CPU {budget:.1f} ms per frame against a 33.3 ms budget at 30 FPS",
           file=sys.stderr)
     return results

@@ -4,7 +4,8 @@ Pupil runs its plugins in its own Python (a frozen 3.11 for the v3.6 bundle, you
 the package is installed *for* it, beside a thin loader (``pupil_plugin.loader_template``)::
 
     <settings dir>/plugins/gaze_robot_control.py     the loader
-    <settings dir>/plugins/gaze_robot_deps/          pip install --target: this package, eclipse-zenoh, tomli
+    <settings dir>/plugins/gaze_robot_deps/          pip install --target: this package, eclipse-zenoh, tomli,
+                                                     zstandard (depth recordings)
                                                      (and pyrealsense2 with --realsense)
 
 Everything goes in with ``--no-deps``: Pupil's own numpy (1.26), OpenCV (4.8), pyzmq and msgpack are used, never a
@@ -26,7 +27,7 @@ from pathlib import Path
 from pupil_plugin.loader_template import DEPS_DIR, LOADER_FILE, loader_source
 
 #: Third-party packages the plugin needs that Pupil does not ship (requirement strings as in setup.cfg).
-EXTRA_REQUIREMENTS = ("eclipse-zenoh>=1.9,<2", "tomli>=2.0")
+EXTRA_REQUIREMENTS = ("eclipse-zenoh>=1.9,<2", "tomli>=2.0", "zstandard>=0.22")
 REALSENSE_REQUIREMENT = "pyrealsense2>=2.54"
 #: Top-level modules Pupil ships; a copy of any in the deps folder would shadow or clash with Pupil's.
 PUPIL_SHIPPED = ("numpy", "cv2", "zmq", "msgpack", "scipy", "sklearn", "av", "pyglui", "glfw", "OpenGL",

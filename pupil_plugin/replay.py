@@ -346,11 +346,14 @@ class ReplayInputs:
     def _depth_frames(self, start: int):
         """The depth frame (or None) of every world frame with a finite timestamp from ``start`` on, in order: on a
         thread of its own, the depth PNGs decode while the world video does (both release the GIL)."""
-        timer = self.timer
+        timer, buffer = self.timer, self.depth_buffer
         for t in self.world.timestamps[start:]:
             if np.isfinite(t):
                 tick = time.perf_counter()
-                depth_m = self._depth_for(float(t))
+                out = None if buffer is None else buffer(float(t))
+                if buffer is not None:
+                    tick = timer.add("waiting for a free frame slot", tick)
+                depth_m = self._depth_for(float(t), out)
                 timer.add("depth decode", tick)
                 yield depth_m
 
@@ -366,8 +369,7 @@ class ReplayInputs:
                       f"pose, no gaze point, no goals")
             return None
 
-    def _depth_for(self, t: float):
-        out = None if self.depth_buffer is None else self.depth_buffer(t)
+    def _depth_for(self, t: float, out: np.ndarray | None = None):
         index = self.depth.nearest(t)
         if index < 0 or abs(float(self.depth.timestamps[index]) - t) > self.max_depth_offset_s:
             return None

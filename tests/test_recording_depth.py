@@ -92,18 +92,83 @@ def test_reads_a_hand_packed_stream_and_time_windows(tmp_path):
         assert [i for i, _, _ in reader] == [0, 1, 2, 3, 4]
 
 
-def test_our_file_needs_only_msgpack_and_cv2(tmp_path):
-    """What Pupil Player (or any tool) does without our code: unpack the pairs, decode the PNG."""
-    units = random_units(np.random.default_rng(2))
-    with DepthWriter(tmp_path, frame_size=(W, H), depth_unit_m=0.0005) as writer:
-        writer.write_units(units, 3.25)
+def _only_datum(tmp_path) -> dict:
     with open(tmp_path / "depth.pldata", "rb") as fh:
         ((topic, payload),) = list(msgpack.Unpacker(fh, raw=False))
-    datum = msgpack.unpackb(payload, raw=False)
-    assert topic == "depth" and datum["format"] == "png16" and datum["depth_unit_m"] == 0.0005
+    assert topic == "depth"
+    return msgpack.unpackb(payload, raw=False)
+
+
+def test_a_png16_file_needs_only_msgpack_and_cv2(tmp_path):
+    """What Pupil Player (or any tool) does without our code: unpack the pairs, decode the PNG."""
+    units = random_units(np.random.default_rng(2))
+    with DepthWriter(tmp_path, frame_size=(W, H), depth_unit_m=0.0005, depth_format="png16") as writer:
+        writer.write_units(units, 3.25)
+    datum = _only_datum(tmp_path)
+    assert datum["format"] == "png16" and datum["depth_unit_m"] == 0.0005
     assert (datum["width"], datum["height"], datum["timestamp"]) == (W, H, 3.25)
     np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(datum["png"], np.uint8), cv2.IMREAD_UNCHANGED), units)
     np.testing.assert_array_equal(np.load(tmp_path / "depth_timestamps.npy"), [3.25])
+
+
+def test_a_zstd16_file_needs_only_msgpack_and_zstandard(tmp_path):
+    """The default format, by hand: one Zstandard frame of the little-endian uint16 rows."""
+    zstandard = pytest.importorskip("zstandard")
+    units = random_units(np.random.default_rng(3))
+    with DepthWriter(tmp_path, frame_size=(W, H), depth_unit_m=0.0005) as writer:
+        assert writer.depth_format == "zstd16"
+        writer.write_units(units, 3.25)
+    datum = _only_datum(tmp_path)
+    assert datum["format"] == "zstd16" and datum["depth_unit_m"] == 0.0005 and "png" not in datum
+    assert (datum["width"], datum["height"], datum["timestamp"]) == (W, H, 3.25)
+    raw = zstandard.ZstdDecompressor().decompress(datum["zstd"])
+    np.testing.assert_array_equal(np.frombuffer(raw, "<u2").reshape(H, W), units)
+
+
+@pytest.mark.parametrize("depth_format", ["png16", "zstd16"])
+def test_both_formats_read_back_the_same_frames(tmp_path, depth_format):
+    rng = np.random.default_rng(8)
+    frames = [random_units(rng) for _ in range(3)]
+    coarse = rng.integers(0, 4000, size=(H // 2, W // 2), dtype=np.uint16)
+    with DepthWriter(tmp_path, frame_size=(W, H), depth_format=depth_format) as writer:
+        for i, units in enumerate(frames):
+            writer.write_units(units, float(i))
+        writer.write_units_coarse(coarse, 3.0)
+    with DepthReader(tmp_path) as reader:
+        for i, units in enumerate(frames):
+            got = reader.units(i)
+            np.testing.assert_array_equal(got, units)
+            got[0, 0] = 7  # the caller's array
+            np.testing.assert_array_equal(reader.depth_m(i), depth_m_from_units(units))
+        np.testing.assert_array_equal(reader.units(3), cv2.resize(coarse, (W, H),
+                                                                  interpolation=cv2.INTER_NEAREST_EXACT))
+
+
+def test_writer_refuses_an_unknown_format(tmp_path):
+    with pytest.raises(ValueError, match="depth_format must be one of"):
+        DepthWriter(tmp_path, frame_size=(W, H), depth_format="jpeg")
+
+
+def _zstd_record(payload: bytes) -> dict:
+    return {"topic": "depth", "timestamp": 1.0, "format": "zstd16", "depth_unit_m": 0.001, "width": W, "height": H,
+            "zstd": payload}
+
+
+@pytest.mark.parametrize("case", ["garbage", "short", "claims too much"])
+def test_a_damaged_zstd_frame_is_a_decode_error(tmp_path, case):
+    zstandard = pytest.importorskip("zstandard")
+    good = np.zeros((H, W), "<u2").tobytes()
+    payload = {"garbage": b"not a zstd frame at all",
+               "short": zstandard.ZstdCompressor().compress(good[:-2]),
+               "claims too much": zstandard.ZstdCompressor().compress(good + good)}[case]
+    with open(tmp_path / "depth.pldata", "wb") as fh:
+        for record in (_zstd_record(zstandard.ZstdCompressor().compress(good)), _zstd_record(payload)):
+            fh.write(msgpack.packb(("depth", msgpack.packb(record, use_bin_type=True)), use_bin_type=True))
+    np.save(tmp_path / "depth_timestamps.npy", np.array([1.0, 2.0]))
+    with DepthReader(tmp_path) as reader:
+        assert not reader.units(0).any()
+        with pytest.raises(DecodeError, match="depth.pldata record 1: .*zstd frame"):
+            reader.depth_m(1)
 
 
 def test_cut_off_file_keeps_whole_frames(tmp_path):

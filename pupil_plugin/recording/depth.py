@@ -1,16 +1,20 @@
-"""The project's lossless depth recording: ``depth.pldata`` (16-bit PNG frames) + ``depth_timestamps.npy``.
+"""The project's lossless depth recording: ``depth.pldata`` (zstd or 16-bit PNG frames) + ``depth_timestamps.npy``.
 
 Format (see ``docs/recording.md`` for the reasons): a Pupil ``.pldata`` stream named ``depth`` — the exact framing
 of :mod:`.pldata` — with one datum per depth frame::
 
-    {"topic": "depth", "timestamp": <Pupil time, s>, "format": "png16", "depth_unit_m": 0.001,
-     "width": <px>, "height": <px>, "png": <bin: a 16-bit greyscale PNG of the frame in depth units>}
+    {"topic": "depth", "timestamp": <Pupil time, s>, "format": "zstd16", "depth_unit_m": 0.001,
+     "width": <px>, "height": <px>, "zstd": <bin: one Zstandard frame of the depth units, uint16 little-endian,
+     row by row>}
+
+or, by writers without the ``zstandard`` package (and in recordings made before it), ``"format": "png16"`` with
+``"png": <bin: a 16-bit greyscale PNG of the frame in depth units>``. Both decode to the same frame.
 
 plus ``depth_timestamps.npy`` (float64, index-aligned, written on close like every Pupil stream). Pixel value
 ``v`` means ``v * depth_unit_m`` metres along the camera's optical axis (z, not range); ``0`` means "no depth".
 Frames are independent PNGs, so frame *i* is one seek and one decode (random access); each record carries its own
 unit and size, so a file cut short still describes itself, and Pupil's own ``load_pldata_file(rec_dir, "depth")``
-reads it. Reading needs numpy, msgpack and cv2 only.
+reads it. Reading needs numpy, msgpack and cv2, and ``zstandard`` for ``zstd16`` records.
 """
 
 from __future__ import annotations
@@ -23,6 +27,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+try:
+    import zstandard
+except ImportError:  # e.g. inside a Pupil bundle without it: png16 is written and read, zstd16 records say why not
+    zstandard = None
+
 from .checks import check_finite, check_frame_size, check_next_time
 from .pldata import PldataReader, PldataWriter
 from .problems import Damage, DecodeError, raise_if_damaged
@@ -31,6 +40,7 @@ from .timestamps import TimeIndex
 __all__ = [
     "DEPTH_STREAM",
     "DEPTH_FORMAT",
+    "DEPTH_FORMATS",
     "DEFAULT_DEPTH_UNIT_M",
     "MAX_DEPTH_UNITS",
     "depth_units_from_m",
@@ -41,7 +51,12 @@ __all__ = [
 ]
 
 DEPTH_STREAM = "depth"
-DEPTH_FORMAT = "png16"
+#: Record formats → the key of their payload. zstd16 decodes 5–7× faster than png16 at 8 % more bytes and encodes
+#: 2× faster (zstd level 3 against PNG zlib level 1 on simulated 586×330 depth; ``benchmarks/bench_depth_format.py``).
+DEPTH_FORMATS = {"zstd16": "zstd", "png16": "png"}
+#: What a DepthWriter writes by default: zstd16 where the zstandard package is installed.
+DEPTH_FORMAT = "zstd16" if zstandard is not None else "png16"
+_ZSTD_LEVEL = 3
 #: The only upsampling a record stored on a coarser grid may ask for (``cv2.INTER_NEAREST_EXACT``).
 UPSAMPLING = "nearest_exact"
 #: RealSense D400 default ``depth_units``: 1 mm per unit, 65.535 m at most.
@@ -138,12 +153,27 @@ class DepthWriter:
         Every frame must have this size.
     depth_unit_m : float
         Metres per stored unit (RealSense: the sensor's ``get_depth_scale()``).
+    depth_format : {"zstd16", "png16"}
+        Record format (default :data:`DEPTH_FORMAT`).
+
+    Raises
+    ------
+    ValueError
+        An unknown ``depth_format``, or ``"zstd16"`` without the zstandard package.
     """
 
     def __init__(self, rec_dir, *, frame_size, depth_unit_m: float = DEFAULT_DEPTH_UNIT_M,
-                 name: str = DEPTH_STREAM):
+                 name: str = DEPTH_STREAM, depth_format: str = DEPTH_FORMAT):
         self.frame_size = check_frame_size(frame_size)
         self.depth_unit_m = _check_unit(depth_unit_m)
+        if depth_format not in DEPTH_FORMATS:
+            raise ValueError(f"depth_format must be one of {', '.join(DEPTH_FORMATS)}, got {depth_format!r}")
+        if depth_format == "zstd16" and zstandard is None:
+            raise ValueError("depth_format 'zstd16' needs the zstandard package (pip install zstandard)")
+        self.depth_format = depth_format
+        # One compression context per writer: they are not thread-safe, and a writer is written from one thread.
+        self._encode = (zstandard.ZstdCompressor(level=_ZSTD_LEVEL).compress if depth_format == "zstd16"
+                        else None)
         self._writer = PldataWriter(rec_dir, name)
         self.path = self._writer.path
         self._last_t: float | None = None
@@ -166,10 +196,7 @@ class DepthWriter:
         width, height = self.frame_size
         if units.dtype != np.uint16 or units.shape != (height, width):
             raise ValueError(f"depth frame must be uint16 ({height}, {width}), got {units.dtype} {units.shape}")
-        self._writer.append({
-            "topic": DEPTH_STREAM, "timestamp": t, "format": DEPTH_FORMAT, "depth_unit_m": self.depth_unit_m,
-            "width": width, "height": height, "png": encode_depth_png(units),
-        })
+        self._writer.append(self._record(t, units))
         self._last_t = t
 
     def write_m(self, depth_m, t_pupil_s: float) -> None:
@@ -191,12 +218,20 @@ class DepthWriter:
                                                               0 < units.shape[1] <= width):
             raise ValueError(f"coarse depth must be uint16 (h, w) no larger than ({height}, {width}), "
                              f"got {units.dtype} {units.shape}")
-        self._writer.append({
-            "topic": DEPTH_STREAM, "timestamp": t, "format": DEPTH_FORMAT, "depth_unit_m": self.depth_unit_m,
-            "width": width, "height": height, "png": encode_depth_png(units),
-            "stored_size": [int(units.shape[1]), int(units.shape[0])], "upsampling": UPSAMPLING,
-        })
+        record = self._record(t, units)
+        record.update(stored_size=[int(units.shape[1]), int(units.shape[0])], upsampling=UPSAMPLING)
+        self._writer.append(record)
         self._last_t = t
+
+    def _record(self, t: float, units: np.ndarray) -> dict:
+        width, height = self.frame_size
+        if self._encode is None:
+            payload = encode_depth_png(units)
+        else:
+            payload = self._encode(np.ascontiguousarray(units, dtype="<u2").tobytes())
+        return {"topic": DEPTH_STREAM, "timestamp": t, "format": self.depth_format,
+                "depth_unit_m": self.depth_unit_m, "width": width, "height": height,
+                DEPTH_FORMATS[self.depth_format]: payload}
 
     def write_m_coarse(self, coarse_depth_m, t_pupil_s: float) -> None:
         """:meth:`write_units_coarse` for metric depth."""
@@ -224,7 +259,7 @@ class DepthReader:
     FileNotFoundError
         When ``depth.pldata`` does not exist.
     DecodeError
-        When its first record is not a ``png16`` depth frame (this is not a depth stream).
+        When its first record is not a ``zstd16`` or ``png16`` depth frame (this is not a depth stream).
     """
 
     def __init__(self, rec_dir, name: str = DEPTH_STREAM):
@@ -247,15 +282,18 @@ class DepthReader:
             damage.append(Damage(self._data.timestamps_path.name, "depth timestamps do not increase strictly"))
         self.damage: tuple[Damage, ...] = tuple(damage)
         self._time_index: TimeIndex | None = None
+        # A decompression context is not thread-safe: a reader is read from one thread at a time (as files are).
+        self._decompress = None
 
     def _check_header(self, datum: dict, index: int) -> None:
         def bad(reason: str) -> DecodeError:
             return DecodeError(f"{self.path.name} record {index}: {reason}")
 
-        if datum.get("format") != DEPTH_FORMAT:
-            raise bad(f"format is {datum.get('format')!r}, expected {DEPTH_FORMAT!r}")
-        if not isinstance(datum.get("png"), bytes):
-            raise bad("has no 'png' bytes")
+        key = DEPTH_FORMATS.get(datum.get("format"))
+        if key is None:
+            raise bad(f"format is {datum.get('format')!r}, expected one of {', '.join(map(repr, DEPTH_FORMATS))}")
+        if not isinstance(datum.get(key), bytes):
+            raise bad(f"has no {key!r} bytes")
         size = (datum.get("width"), datum.get("height"))
         unit = datum.get("depth_unit_m")
         if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
@@ -273,8 +311,8 @@ class DepthReader:
         """Frame ``index`` as stored: (H, W) uint16 depth units, 0 = no depth."""
         units, coarse = self._stored(index)
         if coarse:
-            units = cv2.resize(units, self.frame_size, interpolation=cv2.INTER_NEAREST_EXACT)
-        return units
+            return cv2.resize(units, self.frame_size, interpolation=cv2.INTER_NEAREST_EXACT)
+        return units if units.flags.writeable else units.astype(np.uint16)  # a zstd frame is a view of its bytes
 
     def depth_m(self, index: int, *, out: np.ndarray | None = None) -> np.ndarray:
         """Frame ``index`` in metres: (H, W) float32, 0 = no depth; decoded into ``out`` (and returned) if given.
@@ -302,7 +340,6 @@ class DepthReader:
         """The record's PNG decoded, and whether it is a coarse grid to upsample."""
         datum = self._data[index]
         self._check_header(datum, index)
-        units = cv2.imdecode(np.frombuffer(datum["png"], dtype=np.uint8), cv2.IMREAD_UNCHANGED)
         width, height = self.frame_size
         stored = datum.get("stored_size")
         if stored is not None:
@@ -314,10 +351,35 @@ class DepthReader:
             expected = (stored[1], stored[0])
         else:
             expected = (height, width)
-        if units is None or units.dtype != np.uint16 or units.shape != expected:
+        if datum["format"] == "png16":
+            units = cv2.imdecode(np.frombuffer(datum["png"], dtype=np.uint8), cv2.IMREAD_UNCHANGED)
             got = "undecodable bytes" if units is None else f"{units.dtype} {units.shape}"
-            raise DecodeError(f"{self.path.name} record {index}: PNG holds {got}, expected uint16 {expected}")
+            if units is None or units.dtype != np.uint16 or units.shape != expected:
+                raise DecodeError(f"{self.path.name} record {index}: PNG holds {got}, expected uint16 {expected}")
+        else:
+            units = self._zstd_units(datum["zstd"], expected, index)
         return units, stored is not None
+
+    def _zstd_units(self, payload: bytes, shape: tuple[int, int], index: int) -> np.ndarray:
+        if zstandard is None:
+            raise DecodeError(f"{self.path.name} record {index}: a zstd16 frame, and the zstandard package is not "
+                              f"installed (pip install zstandard)")
+        if self._decompress is None:
+            self._decompress = zstandard.ZstdDecompressor().decompress
+        size = 2 * shape[0] * shape[1]
+        try:
+            # The header's size is checked first: a damaged one must not make us allocate whatever it claims.
+            claimed = zstandard.frame_content_size(payload)
+            if claimed not in (size, -1):
+                raise DecodeError(f"{self.path.name} record {index}: zstd frame of {claimed} bytes, expected {size} "
+                                  f"(uint16 {shape})")
+            raw = self._decompress(payload, max_output_size=size)
+        except zstandard.ZstdError as exc:
+            raise DecodeError(f"{self.path.name} record {index}: undecodable zstd frame ({exc})") from None
+        if len(raw) != size:
+            raise DecodeError(f"{self.path.name} record {index}: zstd frame holds {len(raw)} bytes, expected "
+                              f"{size} (uint16 {shape})")
+        return np.frombuffer(raw, dtype="<u2").reshape(shape)
 
     __getitem__ = depth_m
 

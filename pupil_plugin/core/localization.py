@@ -1084,9 +1084,9 @@ def _gauss_newton(T_camera_world, Xh, row_map, features, depth_weights, depth_co
     rows = system.reshape(7, 3 * n)
     products = features[:9].reshape(3, 3, n)
     (r00, r01, r02, x), (r10, r11, r12, y), (r20, r21, r22, z), _ = T_camera_world.tolist()
-    # Rows (x, y, 1, z) of the pose, so that one division by z gives a, b and 1/z.
-    T = np.array([r00, r01, r02, x, r10, r11, r12, y, 0.0, 0.0, 0.0, 1.0, r20, r21, r22, z]).reshape(4, 4)
     for _ in range(iterations):
+        # Rows (x, y, 1, z) of the pose, so that one division by z gives a, b and 1/z.
+        T = np.array([r00, r01, r02, x, r10, r11, r12, y, 0.0, 0.0, 0.0, 1.0, r20, r21, r22, z]).reshape(4, 4)
         X = T @ Xh
         depth = X[3]
         if cv2.minMaxLoc(depth)[0] <= 0:
@@ -1112,7 +1112,6 @@ def _gauss_newton(T_camera_world, Xh, row_map, features, depth_weights, depth_co
             a10 * r00 + a11 * r10 + a12 * r20, a10 * r01 + a11 * r11 + a12 * r21, a10 * r02 + a11 * r12 + a12 * r22,
             a20 * r00 + a21 * r10 + a22 * r20, a20 * r01 + a21 * r11 + a22 * r21, a20 * r02 + a21 * r12 + a22 * r22,
             a00 * x + a01 * y + a02 * z + d[3], a10 * x + a11 * y + a12 * z + d[4], a20 * x + a21 * y + a22 * z + d[5])
-        T = np.array([r00, r01, r02, x, r10, r11, r12, y, 0.0, 0.0, 0.0, 1.0, r20, r21, r22, z]).reshape(4, 4)
         if max(abs(d[0]), abs(d[1]), abs(d[2])) < 1e-8 and max(abs(d[3]), abs(d[4]), abs(d[5])) < 1e-7:
             break
     if not math.isfinite(r00 + r01 + r02 + r10 + r11 + r12 + r20 + r21 + r22 + x + y + z):

@@ -244,7 +244,8 @@ class ReplayInputs:
     gaze: object = None  #: PldataReader or None
     openness_recorded: object = None  #: PldataReader of RECORDED_OPENNESS_STREAM, or None
     eye_videos: dict = field(default_factory=dict)  #: eye id → VideoReader
-    pupil_datums: dict = field(default_factory=dict)  #: eye id → list of pupil datums
+    #: eye id → (pupil.pldata reader, the indices of that eye's records), decoded where the eye video is
+    pupil_records: dict = field(default_factory=dict)
     openness_params: OpennessParams = field(default_factory=OpennessParams)
     max_depth_offset_s: float = 0.02
     decoding: str = "process"  #: one of DECODING; "process" becomes "threads" if the process cannot start
@@ -412,9 +413,14 @@ class ReplayInputs:
     def _openness_events(self, eye_id: int):
         video, timer = self.eye_videos[eye_id], self.timer
         tick = time.perf_counter()
+        reader, indices = self.pupil_records[eye_id]
+        pupil = _decoded(reader, indices)
+        if not pupil:
+            self.note(f"pupil.pldata: none of the {len(indices)} pupil datums of eye {eye_id} can be decoded — "
+                      f"eye{eye_id}.mp4 cannot be measured, no openness for eye {eye_id}")
+            return
         frames = ((t, image) for _, t, image in video.gray_frames())
-        for sample in openness_from_eye_frames(frames, self.pupil_datums[eye_id], eye_id=eye_id,
-                                               params=self.openness_params):
+        for sample in openness_from_eye_frames(frames, pupil, eye_id=eye_id, params=self.openness_params):
             timer.add(f"eye{eye_id} video + openness", tick)
             if sample:
                 yield sample.t_pupil_s, OPENNESS, sample
@@ -557,24 +563,29 @@ def _open_openness(inputs: ReplayInputs, source: str) -> None:
                            f"no openness for eye {eye_id}")
         if video is None:
             continue
-        datums = _pupil_datums(pupil, eye_id)
-        if not datums:
+        indices = _pupil_indices(pupil, eye_id)
+        if not indices:
             inputs.note(f"pupil.pldata: no pupil datum of eye {eye_id} — eye{eye_id}.mp4 cannot be measured, no "
                         f"openness for eye {eye_id}")
             continue
         inputs.eye_videos[eye_id] = video
-        inputs.pupil_datums[eye_id] = datums
+        inputs.pupil_records[eye_id] = (pupil, indices)
     if not inputs.eye_videos:
         inputs.note(f"no eye video could be measured — {no_blinks}")
 
 
-def _pupil_datums(reader, eye_id: int) -> list[dict]:
-    """The eye's 2D pupil datums (its 3D ones if it has no 2D), decoded; undecodable records are skipped."""
+def _pupil_indices(reader, eye_id: int) -> list[int]:
+    """The records of the eye's 2D pupil datums (its 3D ones if it has no 2D), by their topics: decoding them is
+    left to where the eye video is decoded (7200 datums a minute, 0.15 s: not on the way to the first frame)."""
     prefix = f"pupil.{eye_id}."
     indices = [i for i, topic in enumerate(reader.topics) if topic.startswith(prefix)]
-    two_d = [i for i in indices if "2d" in reader.topics[i]]
+    return [i for i in indices if "2d" in reader.topics[i]] or indices
+
+
+def _decoded(reader, indices) -> list[dict]:
+    """The records ``indices`` of ``reader``, decoded; undecodable ones are skipped."""
     datums = []
-    for i in two_d or indices:
+    for i in indices:
         try:
             datums.append(reader[i])
         except DecodeError:

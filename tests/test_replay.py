@@ -262,6 +262,21 @@ def test_without_pupil_data_the_eye_video_cannot_be_measured(recording, tmp_path
     assert result.goals == () and result.openness == ()
 
 
+def test_undecodable_pupil_data_is_named_and_stops_only_the_blinks(recording, tmp_path):
+    copy = copy_without(recording, tmp_path)
+    with open(recording / "pupil.pldata", "rb") as fh:
+        records = list(msgpack.Unpacker(fh, raw=False))
+    with open(copy / "pupil.pldata", "wb") as fh:  # the framing and topics intact, every payload not msgpack
+        for topic, _payload in records:
+            fh.write(msgpack.packb((topic, b"\xc1 not msgpack"), use_bin_type=True))
+    result = run_replay(copy, gaze_config())
+    eye0 = sum(topic.startswith("pupil.0.") and "2d" in topic for topic, _ in records)
+    assert (f"pupil.pldata: none of the {eye0} pupil datums of eye 0 can be decoded — eye0.mp4 cannot be measured, "
+            f"no openness for eye 0") in result.notes
+    assert result.goals == () and result.openness == ()
+    assert sum(p.valid for p in result.headset_poses) > 0
+
+
 def test_without_gaze_there_is_no_eye_status(recording, tmp_path):
     result = run_replay(copy_without(recording, tmp_path, "gaze.pldata", "gaze_timestamps.npy"), gaze_config())
     assert any(n.startswith("gaze.pldata: missing") for n in result.notes)

@@ -718,6 +718,7 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
     rec = inputs.recording
     info = rec.info
     pipeline = Pipeline(config.pipeline, tracker_id=config.tracker_id, unix_minus_pupil_s=info.unix_minus_pupil_s)
+    _prepare(pipeline, inputs)
     collector = _Collector(on_goal)
     openness_seen: list[OpennessSample] = []
 
@@ -753,6 +754,21 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
         invalid_inputs=status.invalid_inputs, last_invalid_input=status.last_invalid_input,
         decoding=inputs.decoding,
     )
+
+
+def _prepare(pipeline: Pipeline, inputs: ReplayInputs) -> None:
+    """The pipeline's first-frame work for the world camera, done while the decoders start (the video's header
+    gives the frame size; a recording whose frames differ from it only loses the head start)."""
+    if inputs.world is None or min(inputs.world.frame_size) <= 0:
+        return
+    tick = time.perf_counter()
+    intrinsics = inputs.world_intrinsics(*inputs.world.frame_size)
+    if intrinsics is not None:
+        try:
+            pipeline.prepare(intrinsics)
+        except ValueError:  # the first frame reports it, as an invalid input
+            pass
+    inputs.timer.add("pipeline set-up for the camera", tick)
 
 
 # --- outputs ----------------------------------------------------------------------------------------------------

@@ -99,12 +99,15 @@ class Run:
 
 
 def run(stream: Stream, *, mode: str = "closest_marker", openness: bool = True, depth_for=None,
-        inject=None) -> Run:
+        inject=None, prepare: bool = False) -> Run:
     """Feed the stream as a live host does: per world frame, the eye samples up to it, then the frame.
 
-    ``depth_for(t)`` replaces the frame's depth; ``inject(pipeline, t)`` adds inputs just before frame ``t``.
+    ``depth_for(t)`` replaces the frame's depth; ``inject(pipeline, t)`` adds inputs just before frame ``t``;
+    ``prepare`` calls ``Pipeline.prepare`` with the camera first.
     """
     pipeline = Pipeline(PipelineConfig(workspace=stream.workspace, mode=mode))
+    if prepare:
+        pipeline.prepare(stream.intrinsics)
     result = Run(pipeline)
     samples = stream.openness if openness else []
     o = g = 0
@@ -159,6 +162,21 @@ def test_the_undisturbed_stream_gives_one_goal_per_double_blink(stream, mode):
 
 
 # --- eye-openness stream absent ------------------------------------------------------------------------------
+
+
+def test_preparing_for_the_camera_does_the_first_frames_work_and_changes_no_result(stream, undisturbed):
+    from pupil_plugin.core import gaze_intersection
+
+    gaze_intersection._ray_planes.cache_clear()
+    prepared = Pipeline(PipelineConfig(workspace=stream.workspace))
+    prepared.prepare(stream.intrinsics)
+    assert gaze_intersection._ray_planes.cache_info().currsize == 1  # the rays are there before any frame
+    again = run(stream, prepare=True)
+    assert gaze_intersection._ray_planes.cache_info().misses == 1
+    assert (again.goals, again.poses, again.eye_statuses) == (undisturbed.goals, undisturbed.poses,
+                                                              undisturbed.eye_statuses)
+    with pytest.raises(ValueError, match="CameraIntrinsics"):
+        prepared.prepare("not a camera")
 
 
 def test_without_the_eye_openness_stream_there_is_no_blink_no_command_and_no_goal(stream):

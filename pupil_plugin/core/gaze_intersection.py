@@ -60,6 +60,7 @@ __all__ = [
     "intersect_gaze_with_depth",
     "intersect_gaze_with_full_cloud",
     "pixel_rays",
+    "prepare_camera",
 ]
 
 
@@ -154,6 +155,12 @@ def _pixel_rays_cached(intrinsics: CameraIntrinsics) -> np.ndarray:
 def pixel_rays(intrinsics: CameraIntrinsics) -> np.ndarray:
     """(H, W, 3) viewing rays with z = 1 for every pixel of the (distorted) image; cached per camera."""
     return _pixel_rays_cached(intrinsics)
+
+
+def prepare_camera(intrinsics: CameraIntrinsics) -> None:
+    """Compute and cache what the first intersection with this camera would: its pixel rays and their planes (about
+    0.4 s at 1280×720), so that a host can do it before the first frame instead of in it."""
+    _ray_planes(intrinsics)
 
 
 class _RayPlanes(NamedTuple):

@@ -36,6 +36,7 @@ from pupil_plugin.core.gaze_intersection import (
     IntersectionParams,
     NoIntersection,
     intersect_gaze_with_depth,
+    prepare_camera,
 )
 from pupil_plugin.core.gaze_ray import gaze_ray_from_samples
 from pupil_plugin.core.localization import HeadsetLocalizer, LocalizationResult, LocalizerParams, NoEstimate
@@ -228,6 +229,19 @@ class Pipeline:
             else:
                 self._on_openness(item)
         return self._take_output()
+
+    def prepare(self, intrinsics: CameraIntrinsics) -> None:
+        """Do now what the first frame from this camera would: build its localiser and the per-pixel viewing rays of
+        gaze ∩ depth (about 0.5 s at 1280×720 in all). A host that knows the camera before its first frame calls this
+        off the frame loop (the replay: while its decoding process starts); otherwise the first frame pays.
+
+        Raises
+        ------
+        ValueError
+            ``intrinsics`` is not a camera model the localiser can use (a frame with it would be refused).
+        """
+        self._localizer_for(intrinsics)
+        prepare_camera(intrinsics)
 
     def reset(self, reason: str = "reset") -> None:
         """Forget all state (a new recording, a seek in Player); pending commands are refused with ``reason``."""

@@ -404,10 +404,10 @@ class _PlaneFit:
         plane = np.zeros((len(self.samples), 3))
         plane[:, 2] = 1.0 / np.maximum(self._median(np.sort(self._z_native, axis=1), check=False)[0], 1e-6)
         # That plane's depth along every ray is 1 / plane[:, 2] (its x and y terms are 0).
-        facing = 1.0 / plane[:, 2:]
+        start_z = 1.0 / plane[:, 2:]
         with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a plane never reach it
             for iteration in range(_IRLS_ITERATIONS):
-                weights = self._reweight(plane, facing if iteration == 0 else None)[2]
+                weights = self._reweight(plane, start_z if iteration == 0 else None)[2]
                 sums = np.matmul(self._features, weights[:, :, None])
                 plane = _each_or_nan(np.linalg.solve, self._normal_matrix(sums), sums[:, _RHS_ENTRIES])[..., 0]
             return (plane,) + self._reweight(plane)

@@ -249,6 +249,8 @@ class ReplayInputs:
     openness_params: OpennessParams = field(default_factory=OpennessParams)
     max_depth_offset_s: float = 0.02
     decoding: str = "process"  #: one of DECODING; "process" becomes "threads" if the process cannot start
+    #: Let FFmpeg decode large video frames on threads of its own (the decoding process does not: see there).
+    video_threads: bool = True
     notes: list[str] = field(default_factory=list)
     timer: StageTimes = field(default_factory=StageTimes)
     _closers: list = field(default_factory=list)
@@ -311,7 +313,7 @@ class ReplayInputs:
         try:
             # Gray is all the pipeline looks at (marker detection), and the decoder's luma is a third of a BGR
             # decode.
-            for index, t, gray in world.gray_frames():
+            for index, t, gray in world.gray_frames(threads=self.video_threads):
                 tick = timer.add("world video decode", tick)
                 if not np.isfinite(t):  # a damaged timestamps file: such a frame cannot be placed in time
                     frames_without_time += 1
@@ -419,7 +421,7 @@ class ReplayInputs:
             self.note(f"pupil.pldata: none of the {len(indices)} pupil datums of eye {eye_id} can be decoded — "
                       f"eye{eye_id}.mp4 cannot be measured, no openness for eye {eye_id}")
             return
-        frames = ((t, image) for _, t, image in video.gray_frames())
+        frames = ((t, image) for _, t, image in video.gray_frames(threads=self.video_threads))
         for sample in openness_from_eye_frames(frames, pupil, eye_id=eye_id, params=self.openness_params):
             timer.add(f"eye{eye_id} video + openness", tick)
             if sample:
@@ -482,11 +484,12 @@ def open_inputs(recording, *, openness: str = "auto", openness_params: OpennessP
 
 def open_for_decoding(recording, *, world: bool, eye_ids, openness_params: OpennessParams,
                       max_depth_offset_s: float) -> ReplayInputs:
-    """The parts a decoding process decodes, opened for decoding on threads: the world video and depth (``world``)
-    and the eye videos ``eye_ids`` with their pupil datums. The child of :class:`~pupil_plugin.replay_decoder.
-    DecodeProcess` runs this; its ``events()`` are the world frames and eye openness of :func:`open_inputs`'s."""
+    """The parts a decoding process decodes, opened for decoding on its one thread: the world video and depth
+    (``world``) and the eye videos ``eye_ids`` with their pupil datums. The child of
+    :class:`~pupil_plugin.replay_decoder.DecodeProcess` runs this; its ``events()`` are the world frames and eye
+    openness of :func:`open_inputs`'s."""
     inputs = ReplayInputs(PupilRecording(recording), openness_params=openness_params,
-                          max_depth_offset_s=float(max_depth_offset_s), decoding="threads")
+                          max_depth_offset_s=float(max_depth_offset_s), decoding="inline", video_threads=False)
     if world:
         _open_world(inputs)
     if eye_ids:

@@ -20,8 +20,8 @@ view of it is gone (a finalizer on the slot's array, which numpy keeps as the ba
 that keeps frames never sees them overwritten; one that keeps more than ``SLOTS - 1`` gets copies from then on, so
 the child never waits for slots that will not come back.
 
-The child opens the recording itself (:func:`pupil_plugin.replay.open_for_decoding`) and runs the same decoding
-code as the threaded replay, so the frames, the openness samples and their order are the same; what it notes about
+The child opens the recording itself (:func:`pupil_plugin.replay.open_for_decoding`) and runs the replay's own
+decoding code, on one thread, so the frames, the openness samples and their order are the same; what it notes about
 the recording comes back with ``"end"``. If the child dies, the parent says so in a note and the replay ends there.
 """
 
@@ -319,7 +319,7 @@ def _child_main(fd: int) -> None:
 
 class _ChildSlots:
     """The child's view of the frame slots: which are free (the parent hands them back through the pipe, read here
-    by a thread of its own, so a decoder waiting for a slot never waits on the main thread) and which one each world
+    by a thread of its own, so whoever waits for a slot needs nobody else to read the pipe) and which one each world
     frame went into."""
 
     def __init__(self, conn, ring: memoryview, count: int, frame_size: tuple[int, int]):
@@ -347,8 +347,8 @@ class _ChildSlots:
         return slot
 
     def depth_buffer(self, t: float) -> np.ndarray:
-        """A free slot's depth image, for the world frame at ``t``: the depth decoder's thread asks for one per world
-        frame, in the order of the frames, whether or not the frame has depth."""
+        """A free slot's depth image, for the world frame at ``t``: the depth decoder asks for one per world frame, in
+        the order of the frames, whether or not the frame has depth."""
         slot = self._take()
         self._with_depth.append((t, slot))
         return self._image(slot, np.float32, self._depth_offset)
@@ -379,10 +379,14 @@ class _ChildSlots:
 
 
 def _serve(conn, ring: memoryview, count: int, spec: DecodeSpec) -> None:
+    import cv2
+
     from pupil_plugin.replay import WORLD, open_for_decoding
 
-    # The child's own decoder threads (world video, depth, each eye) meet the GIL here, as in the threaded replay.
-    sys.setswitchinterval(0.001)
+    # One thread: the child has about half a core of work and the pipeline's process needs a whole one, so decoder
+    # threads here (FFmpeg's, OpenCV's, our prefetching) only compete with it. On the 60 s pick-and-place
+    # recording with one other job on the 2 cores: 4.7-5.3x real time with them, 6.2-6.7x without.
+    cv2.setNumThreads(1)
     inputs = open_for_decoding(spec.recording, world=spec.world, eye_ids=spec.eye_ids,
                                openness_params=spec.openness_params, max_depth_offset_s=spec.max_depth_offset_s)
     slots = _ChildSlots(conn, ring, count, spec.frame_size)

@@ -143,6 +143,17 @@ def test_gray_frames_are_the_bgr_frames_in_gray(tmp_path):
     assert list(reader.gray_frames(5, 5)) == []
 
 
+def test_gray_frames_are_the_same_with_and_without_ffmpeg_threads(tmp_path):
+    # 640x480: large enough for FFmpeg's frame threads (smaller videos never use them).
+    frames = [cv2.resize(smooth_frame(i), (640, 480), interpolation=cv2.INTER_LINEAR) for i in range(12)]
+    cv2_video(tmp_path, "world", frames, np.arange(12) / 30.0)
+    reader = VideoReader(tmp_path, "world")
+    threaded, single = list(reader.gray_frames()), list(reader.gray_frames(threads=False))
+    assert len(single) == 12
+    for (i, t, a), (j, u, b) in zip(threaded, single):
+        assert (i, t) == (j, u) and np.array_equal(a, b)
+
+
 def test_gray_frames_without_pyav_come_from_opencv(tmp_path, monkeypatch):
     cv2_video(tmp_path, "world", [smooth_frame(i) for i in range(4)], np.arange(4) / 30.0)
     reader = VideoReader(tmp_path, "world")

@@ -225,9 +225,12 @@ class VideoReader:
         finally:
             capture.release()
 
-    def gray_frames(self, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, float, np.ndarray]]:
+    def gray_frames(self, start: int = 0, stop: int | None = None, *,
+                    threads: bool = True) -> Iterator[tuple[int, float, np.ndarray]]:
         """Like :meth:`frames`, with (h, w) uint8 gray images (full range, as ``COLOR_BGR2GRAY`` would give within
         the chroma rounding of the BGR conversion, ±3 levels).
+
+        ``threads=False`` keeps FFmpeg to the calling thread (for a decoder that must leave the other cores free).
 
         Raises
         ------
@@ -251,7 +254,7 @@ class VideoReader:
                 stream = container.streams.video[0]
                 # FFmpeg's frame threads pay off on large frames only (measured: 0.66 → 0.50 ms at 1280×720, slower
                 # on 192×192 eye frames).
-                stream.thread_type = "AUTO" if stream.width * stream.height >= 640 * 480 else "NONE"
+                stream.thread_type = "AUTO" if threads and stream.width * stream.height >= 640 * 480 else "NONE"
                 for frame in container.decode(stream):
                     if index >= stop:
                         break

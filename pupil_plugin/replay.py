@@ -13,8 +13,10 @@ The recording's parts become the pipeline's three inputs, merged into one time-o
 They are pushed in time order and ``process()`` runs after every world frame — exactly the batches a Capture
 plugin makes — so the goals equal the plugin's for the same data. Decoding (video, depth PNGs, eye video) runs in a
 child process (:mod:`pupil_plugin.replay_decoder`, frames through shared memory), so it overlaps with the pipeline on
-another core without competing for its GIL; ``decoding="threads"`` decodes on background threads instead, and
-``"inline"`` on the caller's thread. The result is the same either way.
+another core without competing for its GIL; ``decoding="inline"`` decodes on the caller's thread (also what happens
+when the process cannot start), and ``"threads"`` on background threads of this process (what the replay did before
+the process: now slower than inline, because the decoders and the pipeline share one GIL; kept for comparison). The
+result is the same either way.
 
 What a recording lacks or has damaged is said in ``ReplayResult.notes``, naming the file and what could not run
 because of it; everything that can run still runs. ``write_outputs`` writes what the pipeline produced as Pupil
@@ -248,7 +250,7 @@ class ReplayInputs:
     pupil_records: dict = field(default_factory=dict)
     openness_params: OpennessParams = field(default_factory=OpennessParams)
     max_depth_offset_s: float = 0.02
-    decoding: str = "process"  #: one of DECODING; "process" becomes "threads" if the process cannot start
+    decoding: str = "process"  #: one of DECODING; "process" becomes "inline" if the process cannot start
     #: Let FFmpeg decode large video frames on threads of its own (the decoding process does not: see there).
     video_threads: bool = True
     notes: list[str] = field(default_factory=list)
@@ -296,10 +298,10 @@ class ReplayInputs:
                           max_depth_offset_s=self.max_depth_offset_s)
         try:
             return DecodeProcess(spec, note=self.note, timer=self.timer, intrinsics_for=self.world_intrinsics)
-        except OSError as exc:  # e.g. no room in /dev/shm: the threads decode the same, only slower
-            _log.warning("replay of %s: decoding on threads, the decoding process could not start: %s",
+        except OSError as exc:  # e.g. no room in /dev/shm: decoding inline gives the same, only slower
+            _log.warning("replay of %s: decoding inline, the decoding process could not start: %s",
                          self.recording.path, exc)
-            self.decoding = "threads"
+            self.decoding = "inline"
             return None
 
     def _world_events(self):
@@ -457,8 +459,8 @@ def open_inputs(recording, *, openness: str = "auto", openness_params: OpennessP
     max_depth_offset_s : float
         A world frame takes the nearest depth frame only if it is at most this far away in time.
     decoding : {"process", "threads", "inline"}
-        Where video, depth and eye video decode, a few frames ahead of the pipeline: in a child process (threads if
-        it cannot start), on background threads, or on the caller's thread. The events are the same either way.
+        Where video, depth and eye video decode: in a child process a few frames ahead (inline if it cannot start),
+        on background threads, or on the caller's thread. The events are the same either way.
 
     Raises
     ------
@@ -739,7 +741,7 @@ def run_replay(recording, config: ReplayConfig, *, on_goal: Callable[[GoalPose],
     report = None if progress is None else (lambda t: progress(max(0.0, t - info.start_time_synced_s),
                                                               info.duration_s))
     switch_interval_s = sys.getswitchinterval()
-    if decoding != "inline":
+    if inputs.decoding == "threads":  # the only mode with decoder threads in this process
         sys.setswitchinterval(_PREFETCH_SWITCH_INTERVAL_S)
     try:
         feed(pipeline, events(), on_output=on_output, timer=inputs.timer, progress=report)

@@ -153,6 +153,7 @@ class DecodeProcess:
         self._views_out: set[int] = set()
         self._freed: list[int] = []  # appended by finalizers, on whatever thread drops a frame
         self._to_send: list[int] = []  # freed, not yet handed back
+        self._child_done = False  # its end of the pipe is closed: nothing more is sent to it
         self._frames = 0
 
     def events(self) -> Iterator[tuple[float, int, object]]:
@@ -198,14 +199,14 @@ class DecodeProcess:
         self._collect_freed()
         batch_full = len(self._to_send) >= _HAND_BACK_BATCH
         while True:
+            # Each hand-back wakes the child: slots go back in batches while its frames keep coming, and all at once
+            # when none is waiting (it may be waiting for them).
+            if batch_full or not self._conn.poll(0):
+                self._send_freed()
+            batch_full = True
             try:
-                # Each hand-back wakes the child: slots go back in batches while its frames keep coming, and all at
-                # once when none is waiting (it may be waiting for them).
-                if batch_full or not self._conn.poll(0):
-                    self._send_freed()
-                batch_full = True
                 if self._conn.poll(_POLL_S):
-                    return self._conn.recv()
+                    return self._conn.recv()  # EOFError once it has closed its end and everything it sent is read
                 if self._process.poll() is not None and not self._conn.poll(0):  # its last words may be in flight
                     break
             except (EOFError, OSError):
@@ -228,8 +229,13 @@ class DecodeProcess:
 
     def _send_freed(self) -> None:
         self._collect_freed()
-        if self._to_send:
-            self._conn.send(self._to_send)  # OSError when the child is gone: _receive says so
+        if self._to_send and not self._child_done:
+            try:
+                self._conn.send(self._to_send)
+            except OSError:
+                # Its end is closed: it has finished (its last message is still to be read) or died (reading
+                # finds that out). Either way it needs no slots.
+                self._child_done = True
             self._to_send = []
 
     def _arrays(self, slot: int, has_depth: bool):

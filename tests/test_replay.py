@@ -347,6 +347,10 @@ def test_the_replay_restores_the_interpreters_switch_interval(recording):
 
     before = sys.getswitchinterval()
     seen = []
-    run_replay(recording, gaze_config(), progress=lambda *_: seen.append(sys.getswitchinterval()))
+    run_replay(recording, gaze_config(), decoding="threads",
+               progress=lambda *_: seen.append(sys.getswitchinterval()))
     assert sys.getswitchinterval() == before
-    assert seen and all(interval == pytest.approx(0.001) for interval in seen)  # short while decoders run
+    assert seen and all(interval == pytest.approx(0.001) for interval in seen)  # short while decoder threads run
+    seen.clear()
+    run_replay(recording, gaze_config(), progress=lambda *_: seen.append(sys.getswitchinterval()))
+    assert seen and all(interval == before for interval in seen)  # no decoder threads here: left alone

@@ -11,7 +11,7 @@ import pytest
 
 from pupil_plugin import replay_decoder
 from pupil_plugin.core.eye_openness import OpennessParams
-from pupil_plugin.recording import NotARecordingError
+from pupil_plugin.recording import NotARecordingError, PupilRecording
 from pupil_plugin.replay import GAZE, OPENNESS, WORLD, StageTimes, open_inputs, run_replay
 from pupil_plugin.replay_decoder import DecodeProcess, DecodeSpec
 from pupil_plugin.replay_config import ReplayConfig
@@ -146,13 +146,39 @@ def test_a_child_that_dies_ends_the_stream_with_a_note(recording):
                      f"ends there"]
 
 
-def test_no_room_for_the_frames_falls_back_to_threads(recording, monkeypatch):
+def test_a_child_that_finished_before_its_last_messages_are_read_is_not_taken_for_dead(tmp_path):
+    # Its five or six frames fit the six slots: the child sends everything and exits while the parent holds four
+    # frames. Dropping them frees a batch of slots, and handing it back finds the child's end closed, with its last
+    # frames and its "end" still unread.
+    short = tmp_path / "short"
+    record_scenario(build_scenario("gaze-intersection", seed=0, duration_s=0.6, world_size=(640, 360),
+                                   world_fps=10.0), short)
+    n_world = len(PupilRecording(short).video("world"))
+    assert 5 <= n_world <= replay_decoder.SLOTS
+    notes = []
+    process = DecodeProcess(_spec(short), note=notes.append, timer=StageTimes(), intrinsics_for=lambda w, h: None)
+    events = process.events()
+    held = []
+    while len(held) < 4:
+        event = next(events)
+        if event[1] == WORLD:
+            held.append(event[2])
+    del event
+    process._process.wait(timeout=60)  # the child has sent everything and gone
+    held.clear()  # frees at least three slots (the generator still holds the last frame's arrays)
+    rest = list(events)
+    assert sum(kind == WORLD for _, kind, _ in rest) == n_world - 4
+    assert notes == []
+    assert "world video decode" in process._timer.seconds  # the "end" message arrived
+
+
+def test_no_room_for_the_frames_falls_back_to_decoding_inline(recording, monkeypatch):
     def full(size):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(replay_decoder, "_ring_file", full)
     result = run_replay(recording, CONFIG)
-    assert result.decoding == "threads"
+    assert result.decoding == "inline"
     assert len(result.goals) == 1
 
 

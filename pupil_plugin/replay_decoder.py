@@ -30,13 +30,11 @@ from __future__ import annotations
 import collections
 import mmap
 import os
-import queue
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import traceback
 import weakref
@@ -324,33 +322,22 @@ def _child_main(fd: int) -> None:
 
 
 class _ChildSlots:
-    """The child's view of the frame slots: which are free (the parent hands them back through the pipe, read here
-    by a thread of its own, so whoever waits for a slot needs nobody else to read the pipe) and which one each world
-    frame went into."""
+    """The child's view of the frame slots: which are free (the parent hands them back through the pipe) and which
+    one each world frame went into. The child decodes on one thread, which reads the pipe when it needs a slot."""
 
     def __init__(self, conn, ring: memoryview, count: int, frame_size: tuple[int, int]):
-        self._ring, self._width, self._height = ring, *frame_size
+        self._conn, self._ring, self._width, self._height = conn, ring, *frame_size
         self._depth_offset, self._slot_bytes = _slot_layout(frame_size)
-        self._free: queue.SimpleQueue = queue.SimpleQueue()
-        for slot in range(count):
-            self._free.put(slot)
+        self._free = list(range(count))
         self._with_depth: collections.deque = collections.deque()  # (t, slot) the depth decoder took, in order
-        threading.Thread(target=self._receive, args=(conn,), name="replay-decoder-slots", daemon=True).start()
-
-    def _receive(self, conn) -> None:
-        try:
-            while True:
-                for slot in conn.recv():
-                    self._free.put(slot)
-        except (EOFError, OSError):
-            self._free.put(None)  # the parent is gone: whoever waits for a slot stops
 
     def _take(self) -> int:
-        slot = self._free.get()
-        if slot is None:
-            self._free.put(None)
-            raise EOFError("the replay stopped listening")
-        return slot
+        """A free slot; waits for the parent to hand one back (EOFError when the parent is gone)."""
+        while self._conn.poll():
+            self._free.extend(self._conn.recv())
+        while not self._free:
+            self._free.extend(self._conn.recv())
+        return self._free.pop()
 
     def depth_buffer(self, t: float) -> np.ndarray:
         """A free slot's depth image, for the world frame at ``t``: the depth decoder asks for one per world frame, in
@@ -377,7 +364,7 @@ class _ChildSlots:
         return slot
 
     def release(self, slot: int) -> None:
-        self._free.put(slot)
+        self._free.append(slot)
 
     def _image(self, slot: int, dtype, offset: int) -> np.ndarray:
         return np.frombuffer(self._ring, dtype, count=self._width * self._height,
@@ -390,8 +377,8 @@ def _serve(conn, ring: memoryview, count: int, spec: DecodeSpec) -> None:
     from pupil_plugin.replay import WORLD, open_for_decoding
 
     # One thread: the child has about half a core of work and the pipeline's process needs a whole one, so decoder
-    # threads here (FFmpeg's, OpenCV's, our prefetching) only compete with it. On the 60 s pick-and-place
-    # recording with one other job on the 2 cores: 4.7-5.3x real time with them, 6.2-6.7x without.
+    # threads here (FFmpeg's, OpenCV's, our prefetching) only compete with it (bench_replay: 5.8-5.9x with them,
+    # other jobs paused; 6.05x without, with one other job running).
     cv2.setNumThreads(1)
     inputs = open_for_decoding(spec.recording, world=spec.world, eye_ids=spec.eye_ids,
                                openness_params=spec.openness_params, max_depth_offset_s=spec.max_depth_offset_s)

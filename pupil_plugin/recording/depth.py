@@ -51,8 +51,8 @@ __all__ = [
 ]
 
 DEPTH_STREAM = "depth"
-#: Record formats → the key of their payload. zstd16 decodes 5–7× faster than png16 at 8 % more bytes and encodes
-#: 2× faster (zstd level 3 against PNG zlib level 1 on simulated 586×330 depth; ``benchmarks/bench_depth_format.py``).
+#: Record formats → the key of their payload. zstd16 reads 5× faster than png16 and writes 1.6× faster, for 8–11 %
+#: more bytes (zstd level 3 against PNG zlib level 1, ``benchmarks/bench_depth_format.py``).
 DEPTH_FORMATS = {"zstd16": "zstd", "png16": "png"}
 #: What a DepthWriter writes by default: zstd16 where the zstandard package is installed.
 DEPTH_FORMAT = "zstd16" if zstandard is not None else "png16"

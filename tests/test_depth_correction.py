@@ -7,6 +7,7 @@ import tomllib
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from pupil_plugin import fit_depth_cli
 from pupil_plugin.cli import SUBCOMMANDS
@@ -59,6 +60,34 @@ def test_thesis_polynomial_is_not_the_least_squares_fit_of_table1():
     assert residuals_mm.sum() == pytest.approx(-2.9, abs=0.05)
     fit = fit_depth_correction(TRUE_MM / 1000, TABLE1_MEAN_MM / 1000)
     assert abs(fit.residuals_m.sum()) < 1e-12
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(1e-3, 1e3), min_size=5, max_size=5))
+def test_weighted_fits_of_table1_alternate_around_the_truth(weights):
+    # Whatever the (positive) weights, a cubic's residuals at five points are orthogonal to every cubic in the
+    # weighted inner product, so they alternate in sign. Table 4's errors (-0.1, +0.1, -0.8, -0.7, -1.6 mm) do
+    # not: no least-squares fit of Table 1, weighted in any way, gives Table 4 exactly.
+    fit = fit_depth_correction(TRUE_MM / 1000, TABLE1_MEAN_MM / 1000, std_m=1.0 / np.sqrt(weights))
+    residuals = fit.residuals_m
+    scale = np.abs(residuals).max()
+    signs = np.sign(np.where(np.abs(residuals) > 1e-9 * max(scale, 1e-12), residuals, 0.0))
+    nonzero = signs[signs != 0]
+    assert np.all(nonzero[1:] != nonzero[:-1])
+    assert np.any(np.diff(np.sign(TABLE4_MEAN_MM - TRUE_MM)) == 0)
+
+
+def test_table4_within_1mm_only_with_weights_that_correct_worse():
+    # Fits weighted by sigma^-p (p = 0: plain least squares, p = 2: inverse variance). Only p near 4 lands within
+    # 1 mm of Table 4, and it leaves the 2750 mm average more than 2 mm off the truth (Table 4 itself: 1.6 mm).
+    for p in np.arange(0.0, 8.01, 0.25):
+        fit = fit_depth_correction(TRUE_MM / 1000, TABLE1_MEAN_MM / 1000, std_m=(TABLE1_STD_MM / 1000) ** (p / 2))
+        corrected_mm = fit.corrected_m * 1000
+        if np.max(np.abs(corrected_mm - TABLE4_MEAN_MM)) <= 1.0:
+            assert 3.5 < p < 4.25
+            assert np.max(np.abs(corrected_mm - TRUE_MM)) > 2.0
+        else:
+            assert not 3.75 <= p <= 4.0
 
 
 def test_std_weighted_fit_is_weighted_least_squares():

@@ -9,13 +9,17 @@ This module adds the pacing and follows each goal to its end.
 Pacing: :meth:`GoalPublisher.start_clock` marks "now" as the recording's start; a goal the pipeline decided at
 recording time ``t`` leaves at ``start + (t − t_start) / speed`` — or at once if the replay produced it later than
 that (``GoalDelivery.lateness_s`` says by how much). Each goal is **re-stamped** with the current Unix time when it
-is sent (the daemon refuses goals older than their ``ttl_ms``, and a recording's goals are minutes or years old);
-everything else, including the sequence number, is sent as the pipeline decided it.
+is sent (the daemon refuses goals older than their ``ttl_ms``, and a recording's goals are minutes or years old) and
+**renumbered**: the pipeline numbers a recording's goals by their recorded Unix time in ms, the same numbers on every
+replay, and the daemon refuses a number not above the last one it saw from the tracker. So the publisher numbers
+what it sends as the live plugin does, ``max(last sent + 1, Unix time in ms)``: increasing across replays, restarts
+and live use under one tracker id. Everything else is sent as the pipeline decided it.
 
 While it runs, the publisher records the ``ArmState`` s (for the report's arm trajectory) and what became of each
 goal: refused (with the daemon's reason), superseded by a later goal, stopped short (the arm stalled or was stopped
-while executing it: the state's mode and detail), or reached (``ArmState.goal_sequence`` equal to the goal's and
-``goal_reached``), with the reached pose and how long the arm took.
+while executing it: the state's mode and detail), or reached (``ArmState.goal_sequence`` equal to the number it was
+sent with and ``goal_reached``), with the reached pose and how long the arm took. States and refusals are matched on
+the sent number only, so what the daemon still reports about an earlier run's goal is never taken for a new one's.
 
 Edge module (Zenoh); ``pupil_plugin.replay`` does the rest and never imports it.
 """
@@ -50,10 +54,11 @@ class PublishError(RuntimeError):
 class GoalDelivery:
     """One goal's way to the arm. Times: ``lateness_s`` and ``reach_time_s`` are wall-clock seconds."""
 
-    sequence: int
+    sequence: int  #: the pipeline's number (the result's ``GoalPose.sequence``)
     target_id: str
     t_decided_pupil_s: float  #: when the pipeline decided it, recording time
     sent: bool = False
+    sent_sequence: int = -1  #: the number it was sent with (the daemon's ``goal_sequence``), -1 until sent
     lateness_s: float = math.nan  #: how much later than its paced time it left (0 when on time)
     t_sent_unix_ns: int = 0  #: the stamp it was sent with
     t_sent_monotonic_s: float = math.nan
@@ -100,7 +105,8 @@ class GoalPublisher:
         self._thread: threading.Thread | None = None
         self._t0_monotonic_s: float | None = None
         self._t0_unix_ns: int | None = None
-        self._by_sequence: dict[int, GoalDelivery] = {}
+        self._by_sent_sequence: dict[int, GoalDelivery] = {}
+        self._last_sent_sequence = 0
         self._last_state_t_s = -math.inf
         self._last_refusal: GoalRefusal | None = None
         self._error: BaseException | None = None
@@ -168,7 +174,6 @@ class GoalPublisher:
         delivery = GoalDelivery(goal.sequence, goal.target_id, float(t_decided_pupil_s))
         with self._changed:
             self.deliveries.append(delivery)
-            self._by_sequence.setdefault(goal.sequence, delivery)
         self._pending.put((goal, delivery))
 
     def _run(self) -> None:
@@ -195,9 +200,13 @@ class GoalPublisher:
         return self._t0_monotonic_s + (delivery.t_decided_pupil_s - self.t_start_pupil_s) / self.settings.speed
 
     def _send(self, goal: GoalPose, delivery: GoalDelivery, now: float) -> None:
-        stamped = replace(goal, t_unix_ns=time.time_ns())
+        t_unix_ns = time.time_ns()
+        self._last_sent_sequence = max(self._last_sent_sequence + 1, t_unix_ns // 1_000_000)
+        stamped = replace(goal, sequence=self._last_sent_sequence, t_unix_ns=t_unix_ns)
         self._link.send_goal(stamped)
         with self._changed:
+            self._by_sent_sequence[stamped.sequence] = delivery
+            delivery.sent_sequence = stamped.sequence
             delivery.sent = True
             delivery.t_sent_unix_ns = stamped.t_unix_ns
             delivery.lateness_s = max(0.0, now - self._due_s(delivery))
@@ -220,17 +229,16 @@ class GoalPublisher:
                 self._changed.notify_all()
 
     def _on_state(self, state: ArmState) -> bool:
-        # ArmState does not say whose goal it executes: only states stamped after our goal left count, so a
-        # previous tracker's goal with the same number is never taken for ours.
+        # ArmState does not say whose goal it executes: only states stamped after our goal left count, so another
+        # tracker's goal with the same number is never taken for ours.
         changed = False
         with self._changed:
             for delivery in self.deliveries:
-                sequence = delivery.sequence
+                sequence = delivery.sent_sequence
                 if not delivery.sent or delivery.settled or state.t_unix_ns < delivery.t_sent_unix_ns:
                     continue
-                later = self._by_sequence.get(state.goal_sequence)
-                if later is not None and later.sequence > sequence and later.sent \
-                        and state.t_unix_ns >= later.t_sent_unix_ns:
+                later = self._by_sent_sequence.get(state.goal_sequence)
+                if later is not None and later.sent_sequence > sequence and state.t_unix_ns >= later.t_sent_unix_ns:
                     delivery.superseded = changed = True
                 elif state.goal_sequence == sequence and state.goal_reached:
                     delivery.reached = changed = True
@@ -246,12 +254,10 @@ class GoalPublisher:
         if refusal.tracker_id != self.keys.tracker_id:
             return False
         with self._changed:
-            # The oldest goal of that number still waiting for an answer (a repeated number is refused too).
-            waiting = [d for d in self.deliveries if d.sequence == refusal.sequence and d.sent and not d.settled
-                       and d.t_sent_unix_ns <= refusal.t_unix_ns]
-            if not waiting:
+            delivery = self._by_sent_sequence.get(refusal.sequence)
+            if delivery is None or delivery.settled or refusal.t_unix_ns < delivery.t_sent_unix_ns:
                 return False
-            waiting[0].refusal = f"{refusal.check}: {refusal.reason}"
+            delivery.refusal = f"{refusal.check}: {refusal.reason}"
         return True
 
     # --- waiting ----------------------------------------------------------------------------------------------

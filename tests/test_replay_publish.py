@@ -1,5 +1,6 @@
-"""``GoalPublisher`` against a real daemon process (SimArm) on a free loopback port: paced, re-stamped goals;
-what became of each (reached, refused); the arm states on the recording's clock; no daemon → a clear error."""
+"""``GoalPublisher`` against a real daemon process (SimArm) on a free loopback port: paced, re-stamped and
+renumbered goals; what became of each (reached, refused); the same recording published twice; the arm states on the
+recording's clock; no daemon → a clear error."""
 
 from __future__ import annotations
 
@@ -59,19 +60,37 @@ def test_goals_are_paced_restamped_and_followed_to_the_arm(daemon):
         publisher.start_clock()
         publisher.submit(goal(10), T_START + 0.5)  # due half a second after the start
         publisher.submit(goal(11, position=(0.3, -0.35, 2.5)), T_START + 1.5)  # outside the workspace
-        publisher.submit(goal(11), T_START + 2.5)  # the same number again: a replay, refused
+        publisher.submit(goal(11), T_START + 2.5)  # the pipeline's number again: sent with a number of its own
         assert publisher.wait_until_settled(30.0), publisher.deliveries
         reached, outside, repeated = publisher.deliveries
     assert reached.sent and reached.reached and not reached.refusal
+    assert started_ns // 1_000_000 <= reached.sent_sequence < outside.sent_sequence < repeated.sent_sequence
     assert reached.t_sent_unix_ns - started_ns >= 0.45e9  # not before its paced time
     assert reached.lateness_s < 0.5
     assert abs(reached.reached_position_m[0] - 0.3) < 0.01 and reached.reach_time_s > 0
     assert outside.refusal.startswith("workspace") and not outside.reached
-    assert repeated.refusal and not repeated.reached
+    assert repeated.reached and not repeated.refusal
     # Arm states arrive throughout and map onto the recording's clock from the start.
     assert len(publisher.arm_states) > 20
     first = publisher.pupil_s_from_unix_ns(publisher.arm_states[0].t_unix_ns)
     assert T_START - 1.0 < first < T_START + 1.0
+
+
+def test_the_same_recording_published_twice_reaches_the_arm_both_times(daemon):
+    # The pipeline numbers a recording's goals alike on every replay (their recorded Unix ms). Between the runs the
+    # daemon stops the arm (the tracker's token went) and keeps reporting run 1's goal until it takes run 2's.
+    runs = []
+    for _ in range(2):
+        with GoalPublisher(settings(daemon.port), tracker_id="twice", t_start_pupil_s=T_START) as publisher:
+            publisher.start_clock()
+            # Due after the daemon's minimum interval between goals (the previous test's may have just gone).
+            publisher.submit(replace(goal(1_600_000_000_000), tracker_id="twice"), T_START + 0.6)
+            assert publisher.wait_until_settled(30.0), publisher.deliveries
+            runs.append(publisher.deliveries[0])
+    first, second = runs
+    assert first.reached and not first.refusal, first
+    assert second.reached and not second.refusal and not second.stopped, second
+    assert second.sent_sequence > first.sent_sequence
 
 
 def test_speed_scales_the_pacing(daemon):

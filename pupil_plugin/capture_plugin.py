@@ -62,6 +62,7 @@ _CLOCK_CHANGE_S = 0.05  # Pupil time moved against Unix time by more than this: 
 _LINK_SETTINGS = {"enabled", "robot_id", "tracker_id", "zenoh_connect", "zenoh_config_path"}
 _PIPELINE_SETTINGS = {"mode", "workspace_path", "blink_profile_path", "intersection_shape", "radius_m",
                       "cone_half_angle_deg", "offset_m", "stability_window_s", "worker_thread", "tracker_id"}
+_DEFAULTS = PluginSettings()
 _MODE_LABELS = {"closest_marker": "closest marker", "gaze_intersection": "gaze intersection"}
 # Corner i of a box has the sign bits (x, y, z) of i; an edge joins corners that differ in one bit.
 _BOX_EDGES = tuple((i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1)
@@ -177,7 +178,7 @@ class Gaze_Robot_Control(Plugin):
         return lambda: getattr(self.settings, name)
 
     def _setter(self, name):
-        return lambda value: self._guard(f"setting {name}", self.set_setting, name, value)
+        return lambda value: self._guard(f"setting {name}", self.set_setting, name, _menu_value(name, value))
 
     def set_setting(self, name: str, value) -> bool:
         """Change one setting (what the menu does); a bad value is refused and shown, never raised."""
@@ -615,6 +616,17 @@ class Gaze_Robot_Control(Plugin):
             if trace:
                 logger.debug(trace)
         self._faults[where] = text[:300]
+
+
+def _menu_value(name: str, value):
+    """The value a pyglui element hands its setter, as the setting's type.
+
+    A Switch passes its C ``int`` on/off value (1/0), never a bool; ``PluginSettings`` stays strict for
+    saved sessions and hand-edited input, so the conversion belongs to the menu.
+    """
+    if isinstance(getattr(_DEFAULTS, name, None), bool) and isinstance(value, int):
+        return bool(value)
+    return value
 
 
 def _depth_of(depth_frame, t: float, shape) -> tuple[np.ndarray | None, str]:

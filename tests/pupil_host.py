@@ -92,10 +92,24 @@ class _Synced(UI_element):
 
 
 class Switch(_Synced):
+    """pyglui keeps ``on_val``/``off_val`` as C ints (``cdef int on_val,off_val``): a click calls the setter with
+    the Python int 1 or 0 (for the default True/False), never a bool."""
+
     def __init__(self, attribute_name, attribute_context=None, label=None, on_val=True, off_val=False, setter=None,
                  getter=None):
         super().__init__(attribute_name, attribute_context, label=label, setter=setter, getter=getter)
-        self.on_val, self.off_val = on_val, off_val
+        self.on_val, self.off_val = int(on_val), int(off_val)
+
+    def set(self, value):
+        """Switch to the state ``value`` stands for (on if it equals ``on_val``), as a click into it does."""
+        super().set(self.on_val if value == self.on_val else self.off_val)
+
+    def click(self):
+        """What a click does: on -> off_val, off -> on_val (pyglui compares the synced value with both)."""
+        if self.value == self.on_val:
+            super().set(self.off_val)
+        elif self.value == self.off_val:
+            super().set(self.on_val)
 
 
 class Slider(_Synced):

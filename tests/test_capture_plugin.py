@@ -354,3 +354,21 @@ def test_events_written_by_the_plugin_are_lists_of_packable_dicts(hosts, session
             assert not d["topic"].startswith(datums.OPENNESS_IPC_PREFIX)  # Capture republishes it: no loop
             msgpack.packb(d, use_bin_type=True)
     assert not any(k in world.sent for k in ("depth", "frame", "pupil", "gaze"))
+
+
+def test_menu_switches_turn_robot_control_on_and_the_worker_off(hosts):
+    world, _eye = hosts
+    from test_zenoh_link import free_port
+
+    plugin = world.add(Gaze_Robot_Control, {"zenoh_connect": f"tcp/127.0.0.1:{free_port()}"})
+    switches = {e.attribute_name: e for e in plugin.menu.walk() if isinstance(e, pupil_host.Switch)}
+    switches["enabled"].click()  # pyglui calls the setter with the int 1
+    assert plugin.settings.enabled is True and plugin._link is not None, plugin.status_lines()
+    assert plugin.status_lines()["settings"] == "Settings OK"
+    switches["worker_thread"].click()  # and with 0
+    assert plugin.settings.worker_thread is False
+    world.step()
+    assert plugin._runner is not None and not plugin._runner.threaded
+    switches["enabled"].click()
+    assert plugin.settings.enabled is False and plugin._link is None
+    assert plugin.get_init_dict()["enabled"] is False  # saved as a bool, as msgpack and the strict reader want

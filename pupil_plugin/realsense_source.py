@@ -26,17 +26,23 @@ dummy 1000 px camera; the Recorder saves it as ``world.intrinsics``.
 
 **Timestamps.** Every frame is stamped once, in the capture thread, from librealsense's timestamp (ms) by its
 domain: ``system_time`` and ``global_time`` are the host's system clock, mapped with the current offset between
-Unix time and Pupil time (``time.time() − g_pool.get_timestamp()``, read beside each frame, so Pupil's ``T`` and
-time sync are followed at once); ``hardware_clock`` is the camera's own clock, mapped with the smallest
-(arrival Pupil time − device time) seen over the last ``_HW_WINDOW`` frames — the transfer latency's floor — so
-the USB and scheduling jitter stay out. Stamps strictly increase (Capture's Recorder stops on anything else).
+Unix time and Pupil time (``time.time() − g_pool.get_timestamp()``, read beside each frame); ``hardware_clock`` is
+the camera's own clock, mapped with the smallest (arrival Pupil time − device time) seen over the last
+``_HW_WINDOW`` frames — the transfer latency's floor — so the USB and scheduling jitter stay out. When Pupil time
+is set (Pupil Remote ``T``, a Time_Sync jump; a step of the system clock looks the same) the Unix − Pupil offset
+moves by more than ``_TIMEBASE_STEP_S``: the mapping starts afresh and the next frame is in the new time, as
+Pupil's own UVC source does (Time_Sync's sub-millisecond slews are no restart: the hardware window lags them by at
+most their sum). A wrap or restart of the camera's clock (device time lower than the previous frame's) starts the
+hardware window afresh. Stamps strictly increase (Capture's Recorder stops on anything else) except where Pupil
+time itself went back: a stamp up to one frame interval behind the previous one is jitter and becomes the
+previous + 1 µs; further behind, it is a new time and is kept.
 
 **Depth recording.** Between ``recording.started`` and ``recording.stopped`` the depth frames go into the
 recording folder in the project's lossless format (``depth.pldata`` + ``depth_timestamps.npy``,
 ``pupil_plugin.recording.DepthWriter``; ``docs/recording.md``), stamped like their colour frames so
-``DepthReader.nearest(world_t)`` finds them exactly. PNG encoding costs about 12 ms per 848×480 frame and 27 ms at
-1280×720, so it runs on a writer thread behind a bounded queue; a frame that does not fit is dropped and counted
-in the menu (the timestamps file says which frames exist).
+``DepthReader.nearest(world_t)`` finds them exactly. Encoding a frame (zstd16, or png16 without the zstandard
+package; ``benchmarks/bench_depth_format.py`` prints the cost) runs on a writer thread behind a bounded queue; a
+frame that does not fit is dropped and counted in the menu (the timestamps file says which frames exist).
 
 pyrealsense2 is imported only when a camera is opened or listed, so without it the source says so in its menu.
 """
@@ -59,7 +65,7 @@ from video_capture.base_backend import Base_Manager, Base_Source, SourceInfo
 from pupil_plugin.core.camera import CameraIntrinsics
 
 __all__ = ["RealSense_Source", "RealSense_Manager", "ColorFrame", "DepthFrame", "TimestampMapper",
-           "PipelineStream", "COLOR_MODES"]
+           "pupil_and_offset_s", "PipelineStream", "COLOR_MODES"]
 
 logger = logging.getLogger(__name__)
 
@@ -69,6 +75,11 @@ _DEPTH_SIZE = (848, 480)
 _RETRY_S = 2.0
 _NO_FRAMES_S = 2.0  # this long without a frameset = the camera stopped delivering (unplugged, USB error)
 _HW_WINDOW = 300
+#: Unix − Pupil time moving more than this between two frames means Pupil time was set: Time_Sync jumps by ≥ 10 ms
+#: and slews by ≤ 0.5 ms per step, Pupil Remote's ``T`` by anything.
+_TIMEBASE_STEP_S = 1e-3
+_CLOCK_READ_S = 2e-4  # a clock pair read further apart than this was split by a thread switch: read again
+_CLOCK_READ_TRIES = 5
 _DEPTH_QUEUE = 30
 _OPENCV_MODELS = ("brown_conrady", "none")
 
@@ -121,29 +132,65 @@ class DepthFrame:
 
 
 class TimestampMapper:
-    """librealsense frame time (ms, by domain) → Pupil time (s), strictly increasing (module docstring)."""
+    """librealsense frame time (ms, by domain) → Pupil time (s) (module docstring).
 
-    def __init__(self, window: int = _HW_WINDOW):
+    Parameters
+    ----------
+    window : int
+        Frames over which the hardware clock's offset is the smallest (arrival − device time).
+    frame_interval_s : float
+        A stamp at most this far behind the previous one is jitter (moved just after it); further behind, a new time.
+    """
+
+    def __init__(self, window: int = _HW_WINDOW, *, frame_interval_s: float = 1 / 30):
         self._candidates: deque[float] = deque(maxlen=window)
-        self._last = -math.inf
+        self._frame_interval_s = float(frame_interval_s)
+        self.reset()
 
     def reset(self) -> None:
+        """Forget the mapping: the next frame is stamped from its own clocks alone."""
         self._candidates.clear()
         self._last = -math.inf
+        self._last_device_s = -math.inf
+        self._unix_minus_pupil_s = math.nan
 
     def pupil_s(self, device_ms: float, domain: str, *, arrival_pupil_s: float, unix_minus_pupil_s: float) -> float:
         device_s = float(device_ms) / 1000.0
+        if abs(unix_minus_pupil_s - self._unix_minus_pupil_s) > _TIMEBASE_STEP_S:
+            self.reset()  # Pupil time was set: nothing learnt in the old time base holds
+        self._unix_minus_pupil_s = unix_minus_pupil_s
         if domain in ("system_time", "global_time"):
             t = device_s - unix_minus_pupil_s
         else:  # hardware_clock: the device's own clock
+            if device_s < self._last_device_s:  # its µs counter wrapped (every 2**32 µs) or the camera restarted
+                self._candidates.clear()
+            self._last_device_s = device_s
             self._candidates.append(arrival_pupil_s - device_s)
             t = device_s + min(self._candidates)
         if not math.isfinite(t):
             t = arrival_pupil_s
-        if t <= self._last:
+        if self._last - self._frame_interval_s <= t <= self._last:
             t = self._last + 1e-6
         self._last = t
         return t
+
+
+def pupil_and_offset_s(get_timestamp) -> tuple[float, float]:
+    """Pupil time now and Unix − Pupil time (s), read close together.
+
+    A thread switch between the two clock reads would shift the offset by its length and look like Pupil time being
+    set, so a pair read more than ``_CLOCK_READ_S`` apart is read again (the closest of a few tries is kept).
+    """
+    best = None
+    for _ in range(_CLOCK_READ_TRIES):
+        before = time.time()
+        pupil = get_timestamp()
+        spread = time.time() - before
+        if best is None or spread < best[0]:
+            best = (spread, pupil, before + 0.5 * spread - pupil)
+        if spread <= _CLOCK_READ_S:
+            break
+    return best[1], best[2]
 
 
 # --- librealsense ------------------------------------------------------------------------------------------------
@@ -220,14 +267,14 @@ def intrinsics_of(rs_intrinsics) -> tuple[CameraIntrinsics, str]:
 class _Capture:
     """The capture thread: opens the stream, aligns, stamps, keeps the newest frame pair; retries on errors."""
 
-    def __init__(self, stream_factory, get_timestamp, on_status):
+    def __init__(self, stream_factory, get_timestamp, on_status, *, frame_rate: int = 30):
         self._factory = stream_factory
         self._get_timestamp = get_timestamp
         self._on_status = on_status
         self._latest = None
         self._new = threading.Event()
         self._stop = threading.Event()
-        self._mapper = TimestampMapper()
+        self._mapper = TimestampMapper(frame_interval_s=1.0 / frame_rate)
         self.intrinsics: CameraIntrinsics | None = None
         self.intrinsics_note = ""
         self.device_name = "RealSense"
@@ -277,8 +324,7 @@ class _Capture:
         last_frame_t = time.monotonic()
         while not self._stop.is_set():
             ok, frames = stream.try_wait(100)
-            arrival = self._get_timestamp()
-            unix_minus_pupil = time.time() - arrival
+            arrival, unix_minus_pupil = pupil_and_offset_s(self._get_timestamp)
             if not ok:
                 if time.monotonic() - last_frame_t > _NO_FRAMES_S:
                     raise RuntimeError(f"no frames for {_NO_FRAMES_S:.0f} s (unplugged?)")
@@ -390,7 +436,8 @@ class RealSense_Source(Base_Source):
         self._given_intrinsics = None
         self._capture = None
         try:
-            self._capture = _Capture(self._make_stream, g_pool.get_timestamp, self._set_status)
+            self._capture = _Capture(self._make_stream, g_pool.get_timestamp, self._set_status,
+                                     frame_rate=self._frame_rate)
         except Exception as exc:
             self._set_status(f"cannot start the capture thread: {exc}")
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -25,6 +27,7 @@ from pupil_plugin.realsense_source import (  # noqa: E402
     RealSense_Manager,
     RealSense_Source,
     TimestampMapper,
+    pupil_and_offset_s,
 )
 from pupil_plugin.recording import DepthReader  # noqa: E402
 
@@ -248,5 +251,121 @@ def test_timestamp_mapping_follows_the_device_clock_without_jitter():
     system = TimestampMapper()
     assert system.pupil_s(1_700_000_000_500.0, "system_time", arrival_pupil_s=0.0,
                           unix_minus_pupil_s=1_700_000_000.0) == pytest.approx(0.5)
-    assert system.pupil_s(1_700_000_000_400.0, "global_time", arrival_pupil_s=0.0,
-                          unix_minus_pupil_s=1_700_000_000.0) > 0.5  # never backwards
+
+
+def test_sub_frame_jitter_never_goes_backwards_but_a_larger_step_is_a_new_time():
+    mapper = TimestampMapper(frame_interval_s=1 / 30)
+    stamp = functools.partial(mapper.pupil_s, domain="global_time", arrival_pupil_s=0.0,
+                              unix_minus_pupil_s=1_700_000_000.0)
+    assert stamp(1_700_000_000_500.0) == pytest.approx(0.5)
+    assert stamp(1_700_000_000_490.0) == 0.5 + 1e-6  # 10 ms back: jitter, kept strictly increasing
+    assert stamp(1_700_000_000_400.0) == pytest.approx(0.4)  # 100 ms back (3 frames): not jitter
+
+
+UNIX_0 = 1_700_000_000.0
+
+
+def clocks_with_pupil_time_set(pupil_after_s, *, n=120, jump_at=30, rng=None):
+    """Frame i: (Unix time, Pupil time at capture, Pupil arrival time, Unix − Pupil); Pupil time set at jump_at."""
+    rng = rng or np.random.default_rng(1)
+    i = np.arange(n)
+    unix = UNIX_0 + i / 30
+    pupil = np.where(i < jump_at, 5000.0 + i / 30, pupil_after_s + (i - jump_at) / 30)
+    arrival = pupil + 0.008 + rng.uniform(0, 0.03, n)  # USB + scheduling latency
+    return unix, pupil, arrival, unix - pupil
+
+
+@pytest.mark.parametrize("pupil_after_s", [0.0, 9000.0], ids=["set-back", "set-forward"])
+def test_system_clock_stamps_follow_pupil_time_when_it_is_set(pupil_after_s):
+    # Pupil Remote "T 0.0" or Time_Sync jumping: the frames after it must carry the new time, else no gaze pairs them
+    unix, pupil, arrival, unix_minus_pupil = clocks_with_pupil_time_set(pupil_after_s)
+    mapper = TimestampMapper()
+    stamps = np.array([mapper.pupil_s(u * 1000.0, "global_time", arrival_pupil_s=a, unix_minus_pupil_s=o)
+                       for u, a, o in zip(unix, arrival, unix_minus_pupil)])
+    assert np.allclose(stamps, pupil, atol=1e-5, rtol=0)
+    assert np.all(np.diff(stamps[:30]) > 0) and np.all(np.diff(stamps[30:]) > 0)
+
+
+@pytest.mark.parametrize("pupil_after_s", [0.0, 9000.0], ids=["set-back", "set-forward"])
+def test_hardware_clock_stamps_follow_pupil_time_when_it_is_set(pupil_after_s):
+    unix, pupil, arrival, unix_minus_pupil = clocks_with_pupil_time_set(pupil_after_s)
+    device_ms = 123_456.0 + np.arange(len(unix)) * 1000.0 / 30
+    mapper = TimestampMapper(window=300)
+    stamps = np.array([mapper.pupil_s(d, "hardware_clock", arrival_pupil_s=a, unix_minus_pupil_s=o)
+                       for d, a, o in zip(device_ms, arrival, unix_minus_pupil)])
+    error = stamps - pupil - 0.008
+    assert np.all(np.abs(error) < 0.031)  # from the first frame after the change: at worst one frame's latency
+    assert np.max(np.abs(error[60:])) < 0.002  # and the latency floor again once the window has refilled
+    assert np.all(np.diff(stamps[30:]) > 0)
+
+
+def test_time_sync_slews_do_not_restart_the_hardware_window():
+    # Time_Sync slews Pupil time by up to 0.5 ms per step (every 0.1 s): not a new time base, the latency floor
+    # learnt so far stays (a restart would let the next frames carry up to 30 ms of jitter)
+    rng = np.random.default_rng(2)
+    n = 200
+    true_s = np.arange(n) / 30
+    slew = np.where(np.isin(np.arange(n), [120, 123, 126]), 0.0005, 0.0)
+    pupil = 50.0 + true_s + np.cumsum(slew)
+    arrival = pupil + 0.008 + rng.uniform(0, 0.03, n)
+    unix_minus_pupil = (UNIX_0 + true_s) - pupil
+    mapper = TimestampMapper(window=100)
+    stamps = np.array([mapper.pupil_s(t * 1000.0, "hardware_clock", arrival_pupil_s=a, unix_minus_pupil_s=o)
+                       for t, a, o in zip(true_s, arrival, unix_minus_pupil)])
+    assert np.max(np.abs(stamps[100:] - pupil[100:] - 0.008)) < 0.002 + slew.sum()  # lags the slew at most
+
+
+def test_hardware_clock_wraparound_keeps_stamps_on_time():
+    # A D400's hardware timestamp is a uint32 of microseconds: it wraps every 2**32 µs (71.6 min)
+    rng = np.random.default_rng(3)
+    n = 500
+    pupil = 100.0 + np.arange(n) / 30
+    device_s = (4290.0 + np.arange(n) / 30) % (2**32 / 1e6)
+    assert np.any(np.diff(device_s) < 0)
+    arrival = pupil + 0.008 + rng.uniform(0, 0.03, n)
+    mapper = TimestampMapper(window=300)
+    stamps = np.array([mapper.pupil_s(d * 1000.0, "hardware_clock", arrival_pupil_s=a, unix_minus_pupil_s=0.0)
+                       for d, a in zip(device_s, arrival)])
+    assert np.all(np.abs(stamps - pupil - 0.008) < 0.031)
+    assert np.all(np.diff(stamps) > 0)  # Pupil time went on: the Recorder must not see a step back
+
+
+def test_clock_pair_is_read_again_after_a_thread_switch():
+    calls = []
+
+    def get_timestamp():  # the first read is delayed as if the thread was switched out between the two clocks
+        calls.append(None)
+        if len(calls) == 1:
+            time.sleep(0.005)
+        return time.monotonic() - 100.0
+
+    pupil, unix_minus_pupil = pupil_and_offset_s(get_timestamp)
+    truth = time.time() - (time.monotonic() - 100.0)
+    assert len(calls) >= 2
+    assert abs(unix_minus_pupil - truth) < 0.001
+    assert abs(pupil - (time.monotonic() - 100.0)) < 1.0
+
+
+def test_source_follows_pupil_time_set_back_mid_stream(tmp_path, session):
+    timebase = [0.0]
+    t0 = time.monotonic()
+
+    def get_timestamp():
+        return time.monotonic() - t0 + 1000.0 - timebase[0]
+
+    SoftwareStream.session = session
+    SoftwareStream.fail.clear()
+    host = CaptureHost(tmp_path, get_timestamp=get_timestamp)
+    host.register(Simulated_RealSense_Source)
+    try:
+        host.add(Simulated_RealSense_Source)
+        assert frames(host, 5)[-1][0].timestamp > 999.0
+        timebase[0] = 1000.0  # Pupil Remote "T" / Time_Sync: Pupil time goes back by 1000 s
+        got = frames(host, 15)
+        now = get_timestamp()
+        after = [c.timestamp for c, _ in got if c.timestamp < 500.0]
+        assert len(after) >= 10  # at most the frame pairs already stamped carry the old time
+        assert 0.0 <= after[-1] <= now and now - after[-1] < 1.0
+        assert all(b > a for a, b in zip(after, after[1:]))
+    finally:
+        host.close()

@@ -5,9 +5,10 @@ One thread does everything that touches the arm. Each cycle, at ``[robot] contro
 
 1. liveliness changes of the trackers (a lost tracker stops the arm in this cycle);
 2. poll the arm — or, after a fault, try to reconnect with backoff;
-3. the newest goal and the newest command (``RingChannel(1)``: latest wins, nothing queues up), each
-   decoded strictly, gated (arm ready, sending tracker alive) and checked by the safety envelope, then
-   handed to the arm;
+3. the newest goal (``RingChannel(1)``: latest wins, nothing queues up), then every command that arrived, in
+   order (``FifoChannel``: a stop is never lost behind another command), each decoded strictly, gated (arm
+   ready, not busy for a goal, sending tracker alive) and checked by the safety envelope, then handed to the
+   arm;
 4. publish refusals, the state (at ``state_rate_hz`` and whenever it changes), answer status queries.
 
 Zenoh delivers into channels only; no Zenoh callback exists, so nothing on a Zenoh thread can block, drive
@@ -19,6 +20,10 @@ Refusal checks added to the envelope's (``robot_daemon.safety_envelope``):
 decode         the payload is not a valid message of that key's type (``DecodeError``'s text)
 not_ready      the arm is not connected, is faulted, or became ready in this very cycle (a sample
                that waited while the daemon could not act is never acted on later)
+busy           a goal the envelope accepted while the arm is moving, homing or still braking after a
+               stop: the envelope checks the straight path from a standing arm, and a moving arm
+               would bend away from it (stop first, or wait until it arrives); a gripper command
+               while it homes (the Jaco²'s MoveHome holds its command channel until home)
 tracker_alive  the sending tracker has no liveliness token: no goal, home or gripper command
                without a live tracker (a stop is exempt)
 =============  ===================================================================================
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -42,11 +48,12 @@ from shared.keys import CHANNEL_BY_NAME, RobotKeys
 from shared.messages import ArmCommand, ArmMode, ArmState, CommandKind, GoalPose, GoalRefusal
 from shared.transport import ENCODING, SessionOpenError, open_session, publisher_options
 
-__all__ = ["LivelinessEvent", "CycleInput", "CycleOutput", "Controller", "ZenohLink", "Service", "DAEMON_CHECKS"]
+__all__ = ["LivelinessEvent", "CycleInput", "CycleOutput", "Controller", "ZenohLink", "Service", "DAEMON_CHECKS",
+           "MAX_COMMANDS_PER_CYCLE", "longest_arm_block_s", "watchdog_problem"]
 
 log = logging.getLogger(__name__)
 
-DAEMON_CHECKS = ("decode", "not_ready", "tracker_alive")
+DAEMON_CHECKS = ("decode", "not_ready", "busy", "tracker_alive")
 _MAX_TEXT = 1024  # GoalRefusal.reason, ArmState.detail/last_refusal
 _MODE_OF_STATUS = {
     MotionStatus.IDLE: ArmMode.IDLE,
@@ -58,6 +65,15 @@ _MODE_OF_STATUS = {
 }
 _FINGERS = {CommandKind.GRIPPER_OPEN: (FINGER_OPEN,) * 3, CommandKind.GRIPPER_CLOSE: (FINGER_CLOSED,) * 3}
 _MAX_QUERIES_PER_CYCLE = 8
+#: WATCHDOG=1 at least this often (sd_watchdog_enabled(3) suggests half the timeout): a cycle that blocks (a Kinova
+#: reconnect) then has nearly the whole timeout, not half of it, before systemd restarts the daemon.
+WATCHDOG_PING_MAX_S = 1.0
+#: Commands are few (a person's blinks and buttons); more than this in one 10 ms cycle waits for the next.
+MAX_COMMANDS_PER_CYCLE = 16
+#: The arm counts as standing still below this tool speed, measured over at least _STILL_WINDOW_S (a real arm's
+#: pose readings jitter by a fraction of a millimetre from one poll to the next).
+_STILL_SPEED_M_S = 0.01
+_STILL_WINDOW_S = 0.1
 _REFUSAL_LOG_INTERVAL_S = 1.0
 
 
@@ -73,10 +89,11 @@ class LivelinessEvent:
 
 @dataclass(frozen=True)
 class CycleInput:
-    """What Zenoh delivered since the last cycle: the newest goal and command payloads, every liveliness change."""
+    """What Zenoh delivered since the last cycle: the newest goal payload, every command payload in arrival
+    order, every liveliness change."""
 
     goal: bytes | None = None
-    command: bytes | None = None
+    commands: tuple[bytes, ...] = ()
     liveliness: tuple[LivelinessEvent, ...] = ()
 
 
@@ -125,6 +142,7 @@ class Controller:
         self._detail = "connecting"
         self._stop_reason = ""
         self._snapshot: ArmSnapshot | None = None
+        self._recent_positions: list[tuple[float, tuple[float, ...]]] = []  # (arm clock s, tool position m)
         self._retry_at_s = float("-inf")
         self._backoff_s = config.robot.reconnect_initial_s
         self._alive: set[str] = set()
@@ -145,11 +163,11 @@ class Controller:
         just_ready = self._service_arm(now_s)
         usable = self.ready and not just_ready
         refusals = []
-        # Goal before command: a stop arriving with a goal in the same cycle has the last word.
+        # Goal before commands: a stop arriving with a goal in the same cycle has the last word.
         if inputs.goal is not None:
             refusals.append(self._on_goal(inputs.goal, now_s, usable=usable))
-        if inputs.command is not None:
-            refusals.append(self._on_command(inputs.command, now_s, usable=usable))
+        for command in inputs.commands:
+            refusals.append(self._on_command(command, now_s, usable=usable))
         refusals = tuple(r for r in refusals if r is not None)
         state = self.state()
         key = (state.mode, state.connected, state.goal_sequence, state.goal_reached, state.tracker_alive,
@@ -234,6 +252,11 @@ class Controller:
 
     def _take_snapshot(self, snapshot: ArmSnapshot) -> None:
         self._snapshot = snapshot
+        recent = self._recent_positions
+        recent.append((snapshot.t_monotonic_s, snapshot.position_m))
+        # Keep the newest reading at least _STILL_WINDOW_S older than this one, and those after it.
+        while len(recent) > 2 and snapshot.t_monotonic_s - recent[1][0] >= _STILL_WINDOW_S:
+            del recent[0]
         self._mode = _MODE_OF_STATUS[snapshot.status]
         if snapshot.status is MotionStatus.STALLED:
             self._detail = _short(snapshot.detail)
@@ -245,6 +268,7 @@ class Controller:
     def _fault(self, problem: str, now_s: float) -> None:
         """Any arm failure: stop it as well as one can, refuse everything until it reconnects."""
         self._counters.faults += 1
+        self._recent_positions.clear()  # the arm may move while it is away: no speed across the gap
         try:
             self._arm.stop()
         except ArmError as e:
@@ -317,20 +341,49 @@ class Controller:
             return "tracker_alive", f"{what}: tracker {tracker_id!r} has no liveliness token (alive: {alive})"
         return None
 
+    def _busy(self, what: str) -> tuple[str, str] | None:
+        """Why the arm cannot take ``what`` (a goal or gripper command) now, or None."""
+        if self._mode in (ArmMode.MOVING, ArmMode.HOMING):
+            return "busy", f"{what}: the arm is {self._mode.value}; stop it first or wait until it arrives"
+        # Stopped (on request, after a stall, a lost tracker or a fault) is not standing yet while it brakes. An
+        # arm that arrived converges on a point within the arrival tolerance of the new path's start.
+        if self._mode is ArmMode.STOPPED:
+            speed = self._tool_speed_m_s()
+            if speed >= _STILL_SPEED_M_S:
+                return "busy", f"{what}: the arm is still moving ({speed:.3f} m/s) after it stopped"
+        return None
+
+    def _tool_speed_m_s(self) -> float:
+        """The tool's speed over the recent readings (0 without two readings far enough apart)."""
+        recent = self._recent_positions
+        if len(recent) < 2:
+            return 0.0
+        (t0, p0), (t1, p1) = recent[0], recent[-1]
+        if t1 - t0 < _STILL_WINDOW_S:
+            return 0.0
+        return math.dist(p0, p1) / (t1 - t0)
+
     def _on_goal(self, payload: bytes, now_s: float, *, usable: bool) -> GoalRefusal | None:
         try:
             goal = decode(payload, expected=GoalPose)
         except DecodeError as e:
             return self._refuse("decode", f"goal: {e}")
         ids = {"sequence": goal.sequence, "tracker_id": goal.tracker_id}
-        gate = self._gate(f"goal {goal.sequence}", goal.tracker_id, usable=usable)
+        what = f"goal {goal.sequence}"
+        gate = self._gate(what, goal.tracker_id, usable=usable)
         if gate:
             return self._refuse(*gate, **ids)
-        verdict, self._envelope = check_goal(goal, self._envelope, self._config.safety,
-                                             now_unix_ns=self._clock_unix_ns(), now_monotonic_s=now_s,
-                                             arm_position_m=self._snapshot.position_m)
+        verdict, envelope = check_goal(goal, self._envelope, self._config.safety, now_unix_ns=self._clock_unix_ns(),
+                                       now_monotonic_s=now_s, arm_position_m=self._snapshot.position_m)
         if not verdict:
+            self._envelope = envelope
             return self._refuse(verdict.check, verdict.reason, **ids)
+        # Judged first, so that a replayed or unsafe goal is refused for that; a good goal the arm cannot take now
+        # leaves the envelope as it was (its sequence and the rate interval are not used up).
+        busy = self._busy(what)
+        if busy:
+            return self._refuse(*busy, **ids)
+        self._envelope = envelope
         try:
             self._arm.move_to(goal.position_m, goal.orientation_wxyz, verdict.limits)
         except ArmError as e:
@@ -353,6 +406,8 @@ class Controller:
         what = f"command {command.sequence} ({command.kind.value})"
         if command.kind is not CommandKind.STOP:  # stopping is always allowed: it is what every fault does
             gate = self._gate(what, command.tracker_id, usable=usable)
+            if not gate and command.kind in _FINGERS and self._mode is ArmMode.HOMING:
+                gate = "busy", f"{what}: the arm is homing; the gripper moves once it is home"
             if gate:
                 return self._refuse(*gate, **ids)
         verdict, self._envelope = check_command(command, self._envelope, self._config.safety,
@@ -405,7 +460,9 @@ class ZenohLink:
         self._entities = []
         try:
             self._goal = self._declare(session.declare_subscriber(keys.goal, zenoh.handlers.RingChannel(1)))
-            self._command = self._declare(session.declare_subscriber(keys.command, zenoh.handlers.RingChannel(1)))
+            # FIFO: a stop must not be replaced by a command that arrives after it in the same cycle.
+            self._command = self._declare(session.declare_subscriber(
+                keys.command, zenoh.handlers.FifoChannel(4 * MAX_COMMANDS_PER_CYCLE)))
             # FIFO: every appearance and loss counts, and there are few. history=True reports trackers that
             # were alive before the daemon started.
             self._liveliness = self._declare(session.liveliness().declare_subscriber(
@@ -428,13 +485,16 @@ class ZenohLink:
         return entity
 
     def take(self) -> CycleInput:
-        """The newest goal and command payloads and all liveliness changes since the last call."""
-        goal, command = self._goal.try_recv(), self._command.try_recv()
+        """The newest goal payload, the commands (in order, at most MAX_COMMANDS_PER_CYCLE) and all liveliness
+        changes since the last call."""
+        goal = self._goal.try_recv()
+        commands = []
+        while len(commands) < MAX_COMMANDS_PER_CYCLE and (sample := self._command.try_recv()) is not None:
+            commands.append(sample.payload.to_bytes())
         events = []
         while (sample := self._liveliness.try_recv()) is not None:
             events.append(LivelinessEvent(str(sample.key_expr), sample.kind == self._zenoh.SampleKind.PUT))
-        return CycleInput(goal=None if goal is None else goal.payload.to_bytes(),
-                          command=None if command is None else command.payload.to_bytes(),
+        return CycleInput(goal=None if goal is None else goal.payload.to_bytes(), commands=tuple(commands),
                           liveliness=tuple(events))
 
     def publish(self, output: CycleOutput, *, state_due: bool) -> None:
@@ -468,6 +528,28 @@ class ZenohLink:
             except self._zenoh_error:
                 pass  # the session is already closed
         self._entities.clear()
+
+
+def longest_arm_block_s(config: DaemonConfig) -> float:
+    """The longest a cycle can block in arm calls: a Kinova reconnect (worker start-up and ``InitAPI``, fingers
+    if configured, closing a failed worker). The simulated arm never blocks."""
+    if not config.robot.backend.startswith("kinova"):
+        return 0.0
+    kinova = config.kinova
+    return kinova.startup_timeout_s + (kinova.init_fingers_timeout_s if kinova.init_fingers else 0.0) \
+        + kinova.call_timeout_s
+
+
+def watchdog_problem(config: DaemonConfig, watchdog_timeout_s: float | None) -> str:
+    """Why systemd's watchdog would restart a healthy daemon during a reconnect ("" if it would not)."""
+    if watchdog_timeout_s is None:
+        return ""
+    needed_s = longest_arm_block_s(config) + WATCHDOG_PING_MAX_S
+    if watchdog_timeout_s > needed_s:
+        return ""
+    return (f"WatchdogSec={watchdog_timeout_s:g}s is not above the longest arm reconnect ({needed_s:g} s: [kinova] "
+            f"startup_timeout_s, init_fingers_timeout_s if init_fingers, call_timeout_s, and {WATCHDOG_PING_MAX_S:g} s "
+            "between pings): systemd would restart the daemon while it reconnects; raise WatchdogSec")
 
 
 class Service:
@@ -527,6 +609,11 @@ class Service:
         period_s = 1.0 / self._config.robot.control_rate_hz
         state_period_s = 1.0 / self._config.robot.state_rate_hz
         watchdog_s = self._notifier.watchdog_interval_s
+        if watchdog_s is not None:
+            problem = watchdog_problem(self._config, 2.0 * watchdog_s)
+            if problem:
+                log.warning("%s", problem)
+            watchdog_s = min(watchdog_s, WATCHDOG_PING_MAX_S)
         ready_sent = announced = False
         next_state_s = next_watchdog_s = next_cycle_s = time.monotonic()
         last_mode = None

@@ -125,6 +125,13 @@ def started(**sections):
     return controller, arm, clock
 
 
+def standing(controller, clock):
+    """Cycles until the arm has finished its motion (arrived or stopped short) and stands still."""
+    until(controller, clock, lambda o: o.state.mode is not ArmMode.MOVING)
+    for _ in range(20):
+        run(controller, clock)
+
+
 def until(controller, clock, predicate, *, max_cycles=2000, dt_s=0.01):
     for _ in range(max_cycles):
         out = run(controller, clock, dt_s=dt_s)
@@ -157,7 +164,7 @@ def test_a_goal_is_executed_and_its_arrival_reported():
 ])
 def test_malformed_payloads_are_refused_as_decode_and_counted(payload, field):
     controller, arm, clock = started()
-    out = run(controller, clock, CycleInput(goal=payload, command=payload))
+    out = run(controller, clock, CycleInput(goal=payload, commands=(payload,)))
     assert [r.check for r in out.refusals] == ["decode", "decode"]
     assert all(r.sequence == -1 and r.tracker_id == "unknown" and r.reason for r in out.refusals)
     assert out.refusals[0].reason.startswith("goal: ") and out.refusals[1].reason.startswith("command: ")
@@ -170,7 +177,7 @@ def test_malformed_payloads_are_refused_as_decode_and_counted(payload, field):
 
 def test_a_goal_on_the_command_key_is_refused():
     controller, arm, clock = started()
-    out = run(controller, clock, CycleInput(command=goal(clock, 1)))
+    out = run(controller, clock, CycleInput(commands=(goal(clock, 1),)))
     (refusal,) = out.refusals
     assert refusal.check == "decode" and "expected arm_command, got goal_pose" in refusal.reason
 
@@ -179,6 +186,8 @@ def test_replays_are_refused_by_sequence():
     controller, arm, clock = started(safety={"min_goal_interval_s": 0.0})
     first = goal(clock, 7)
     assert run(controller, clock, CycleInput(goal=first)).refusals == ()
+    standing(controller, clock)  # the goal is judged, not "busy"
+    first = goal(clock, 7)  # the same sequence, fresh again
     out = run(controller, clock, CycleInput(goal=first))
     assert [(r.check, r.sequence, r.tracker_id) for r in out.refusals] == [("sequence", 7, "t1")]
     out = run(controller, clock, CycleInput(goal=goal(clock, 6)))
@@ -251,15 +260,15 @@ def test_losing_one_of_two_trackers():
 def test_commands_stop_home_and_gripper():
     controller, arm, clock = started()
     run(controller, clock, CycleInput(goal=goal(clock, 1)))
-    out = run(controller, clock, CycleInput(command=command(clock, 1, CommandKind.STOP)))
+    out = run(controller, clock, CycleInput(commands=(command(clock, 1, CommandKind.STOP),)))
     assert out.refusals == () and arm.names()[-1] == "stop"
     assert out.state.mode is ArmMode.STOPPED and out.state.detail == "stop command 1 from t1"
-    run(controller, clock, CycleInput(command=command(clock, 2, CommandKind.GRIPPER_CLOSE)))
+    run(controller, clock, CycleInput(commands=(command(clock, 2, CommandKind.GRIPPER_CLOSE),)))
     assert arm.calls[-1] == ("set_fingers", (6800.0, 6800.0, 6800.0))
     out = until(controller, clock, lambda o: o.state.fingers == (6800.0,) * 3)
-    run(controller, clock, CycleInput(command=command(clock, 3, CommandKind.GRIPPER_OPEN)))
+    run(controller, clock, CycleInput(commands=(command(clock, 3, CommandKind.GRIPPER_OPEN),)))
     assert arm.calls[-1] == ("set_fingers", (0.0, 0.0, 0.0))
-    out = run(controller, clock, CycleInput(command=command(clock, 4, CommandKind.HOME)))
+    out = run(controller, clock, CycleInput(commands=(command(clock, 4, CommandKind.HOME),)))
     assert arm.names()[-1] == "home" and out.state.mode is ArmMode.HOMING
     out = until(controller, clock, lambda o: o.state.mode is ArmMode.IDLE, dt_s=0.05)
     home = arm.arm.model.home_q_rad
@@ -270,16 +279,68 @@ def test_commands_stop_home_and_gripper():
 def test_a_stop_needs_no_live_tracker_but_home_does():
     controller, arm, clock = make()
     run(controller, clock)
-    out = run(controller, clock, CycleInput(command=command(clock, 1, CommandKind.HOME)))
+    out = run(controller, clock, CycleInput(commands=(command(clock, 1, CommandKind.HOME),)))
     assert out.refusals[0].check == "tracker_alive"
-    out = run(controller, clock, CycleInput(command=command(clock, 2, CommandKind.STOP)))
+    out = run(controller, clock, CycleInput(commands=(command(clock, 2, CommandKind.STOP),)))
     assert out.refusals == () and arm.names()[-1] == "stop"
 
 
 def test_a_stop_in_the_same_cycle_as_a_goal_wins():
     controller, arm, clock = started()
-    out = run(controller, clock, CycleInput(goal=goal(clock, 1), command=command(clock, 1, CommandKind.STOP)))
+    out = run(controller, clock, CycleInput(goal=goal(clock, 1), commands=(command(clock, 1, CommandKind.STOP),)))
     assert arm.names()[-2:] == ["move_to", "stop"] and out.state.mode is ArmMode.STOPPED
+
+
+def test_every_command_of_a_cycle_is_handled_in_order_and_a_stop_is_never_lost():
+    controller, arm, clock = started(safety={"min_command_interval_s": 0.0})
+    run(controller, clock, CycleInput(goal=goal(clock, 1)))
+    out = run(controller, clock, CycleInput(commands=(command(clock, 1, CommandKind.STOP),
+                                                      command(clock, 2, CommandKind.GRIPPER_CLOSE))))
+    assert out.refusals == () and arm.names()[-2:] == ["stop", "set_fingers"]
+    out = run(controller, clock, CycleInput(commands=(command(clock, 3, CommandKind.GRIPPER_OPEN),
+                                                      command(clock, 4, CommandKind.STOP))))
+    assert out.refusals == () and arm.names()[-2:] == ["set_fingers", "stop"]
+    assert out.state.mode is ArmMode.STOPPED and controller.status()["accepted_commands"] == 4
+
+
+def test_a_goal_while_the_arm_moves_is_refused_busy_and_taken_once_it_stands():
+    controller, arm, clock = started(safety={"min_goal_interval_s": 0.0})
+    run(controller, clock, CycleInput(goal=goal(clock, 1)))
+    out = run(controller, clock, CycleInput(goal=goal(clock, 2, (0.35, -0.25, 0.35))))
+    assert [(r.check, r.sequence) for r in out.refusals] == [("busy", 2)] and len(arm.moves) == 1
+    assert "moving" in out.refusals[0].reason and out.state.goal_sequence == 1
+    out = run(controller, clock, CycleInput(goal=goal(clock, 1)))  # judged first: a replay is a replay
+    assert [r.check for r in out.refusals] == ["sequence"]
+    standing(controller, clock)
+    assert run(controller, clock, CycleInput(goal=goal(clock, 3, (0.35, -0.25, 0.35)))).refusals == ()
+    assert len(arm.moves) == 2 and controller.status()["refusals"] == {"busy": 1, "sequence": 1}
+
+
+def test_a_goal_while_the_arm_still_brakes_after_a_stop_is_refused_busy():
+    controller, arm, clock = started(safety={"min_goal_interval_s": 0.0})
+    run(controller, clock, CycleInput(goal=goal(clock, 1, (0.45, -0.1, 0.3))))
+    until(controller, clock, lambda o: math.dist(o.state.position_m, arm.calls[-1][3]) > 0.02)  # under way
+    out = run(controller, clock, CycleInput(commands=(command(clock, 1, CommandKind.STOP),)))
+    assert out.state.mode is ArmMode.STOPPED
+    for _ in range(10):  # the simulated arm brakes at its acceleration limit: not standing within 0.1 s
+        run(controller, clock)
+    out = run(controller, clock, CycleInput(goal=goal(clock, 2)))
+    assert [r.check for r in out.refusals] == ["busy"] and "still moving" in out.refusals[0].reason
+    standing(controller, clock)
+    assert run(controller, clock, CycleInput(goal=goal(clock, 3))).refusals == () and len(arm.moves) == 2
+
+
+def test_while_homing_goals_and_gripper_commands_are_busy_but_a_stop_is_not():
+    controller, arm, clock = started(safety={"min_command_interval_s": 0.0, "min_goal_interval_s": 0.0})
+    run(controller, clock, CycleInput(goal=goal(clock, 1)))
+    standing(controller, clock)
+    out = run(controller, clock, CycleInput(commands=(command(clock, 1, CommandKind.HOME),)))
+    assert out.state.mode is ArmMode.HOMING
+    out = run(controller, clock, CycleInput(goal=goal(clock, 2), commands=(command(clock, 2, CommandKind.GRIPPER_OPEN),)))
+    assert [r.check for r in out.refusals] == ["busy", "busy"] and "homing" in out.refusals[1].reason
+    assert arm.names()[-1] == "home"
+    out = run(controller, clock, CycleInput(commands=(command(clock, 3, CommandKind.STOP),)))
+    assert out.refusals == () and arm.names()[-1] == "stop" and out.state.mode is ArmMode.STOPPED
 
 
 # --- faults and recovery --------------------------------------------------------------------------------------
@@ -293,7 +354,7 @@ def test_link_loss_faults_stops_refuses_and_recovers_with_backoff():
     assert out.state.mode is ArmMode.FAULT and not out.ready and not out.state.connected
     assert "unhealthy" in out.state.detail and "USB" in out.state.detail
     assert arm.names()[-1] == "stop"
-    out = run(controller, clock, CycleInput(goal=goal(clock, 2), command=command(clock, 1, CommandKind.HOME)))
+    out = run(controller, clock, CycleInput(goal=goal(clock, 2), commands=(command(clock, 1, CommandKind.HOME),)))
     assert [r.check for r in out.refusals] == ["not_ready", "not_ready"] and len(arm.moves) == 1
     # Retries 0.5 s, then 1 s, then 2 s (capped) apart while the link stays down.
     connects = []
@@ -331,7 +392,7 @@ def test_samples_waiting_while_the_arm_connects_are_never_acted_on():
     arm.connect_error = None
     clock.t_s += 1.0
     # The goal and the home command were received while the arm was not ready; this cycle connects it.
-    out = run(controller, clock, CycleInput(goal=goal(clock, 1), command=command(clock, 1, CommandKind.HOME)))
+    out = run(controller, clock, CycleInput(goal=goal(clock, 1), commands=(command(clock, 1, CommandKind.HOME),)))
     assert out.ready and [r.check for r in out.refusals] == ["not_ready", "not_ready"]
     assert "before the arm was ready" in out.refusals[0].reason
     assert "move_to" not in arm.names() and "home" not in arm.names()
@@ -343,6 +404,7 @@ def test_a_goal_from_before_a_restart_is_never_executed_after_it():
     old = goal(clock, 5)
     run(controller, clock, CycleInput(goal=old))
     assert len(arm.moves) == 1
+    standing(controller, clock)
     # The daemon restarts (a new controller: fresh sequence state), a second later, as fast as systemd can.
     clock.t_s += 1.0
     restarted = Controller(arm, config_from_dict({}), clock_s=clock, clock_unix_ns=clock.unix_ns)
@@ -475,7 +537,7 @@ def test_hostile_intake_never_crashes_never_moves_and_counts_every_refusal(paylo
     controller, arm, clock = started()
     calls_before = list(arm.calls)
     for payload in payloads:
-        out = run(controller, clock, CycleInput(goal=payload, command=payload))
+        out = run(controller, clock, CycleInput(goal=payload, commands=(payload,)))
         assert len(out.refusals) == 2 and all(r.check and r.reason for r in out.refusals)
         assert out.state.mode is ArmMode.IDLE
     assert arm.calls == calls_before  # not one arm command

@@ -18,6 +18,8 @@ import uuid
 import pytest
 from test_daemon_support import REPO, DaemonProcess, TrackerSession, free_port, write_config
 
+from robot_daemon.config import config_from_dict
+from robot_daemon.service import WATCHDOG_PING_MAX_S, longest_arm_block_s, watchdog_problem
 from robot_daemon.systemd_notify import Notifier, under_journald
 from shared.messages import ArmMode
 
@@ -162,3 +164,17 @@ def test_daemon_log_under_journald(tmp_path):
     lines = daemon.log().splitlines()
     assert "<6>robot_daemon.service: serving robot arm1 (sim backend) on tcp/127.0.0.1:" in lines[0]
     assert all(re.fullmatch(r"<[2-7]>[\w.]+: \S.*", line) for line in lines), lines
+
+
+def test_watchdog_must_outlast_the_longest_kinova_reconnect():
+    sim = config_from_dict({})
+    assert longest_arm_block_s(sim) == 0.0 and watchdog_problem(sim, 2.0) == ""
+    kinova = config_from_dict({"robot": {"backend": "kinova-usb"}, "kinova": {"library_path": "lib.so"}})
+    assert longest_arm_block_s(kinova) == 20.0 + 2.0  # start-up + closing a failed worker, no fingers
+    assert watchdog_problem(kinova, 30.0) == ""  # the shipped unit's WatchdogSec
+    assert watchdog_problem(kinova, None) == ""  # no watchdog: nothing to outlast
+    fingers = config_from_dict({"robot": {"backend": "kinova-usb"},
+                                "kinova": {"library_path": "lib.so", "init_fingers": True}})
+    assert longest_arm_block_s(fingers) == 20.0 + 20.0 + 2.0
+    problem = watchdog_problem(fingers, 30.0)
+    assert "WatchdogSec=30s" in problem and f"{42.0 + WATCHDOG_PING_MAX_S:g} s" in problem

@@ -6,7 +6,7 @@
 2. meanwhile starts ``gaze-robot-daemon`` with the simulated Jaco² (``SimArm``) as a separate process, listening on
    a free loopback port (config written to ``OUT/daemon.toml``, log in ``OUT/daemon.log``);
 3. replays each recording through the pipeline and publishes its goals to the daemon over Zenoh, paced as recorded
-   (one tracker id per scenario: each replay numbers its goals from 1 and the daemon refuses repeated numbers);
+   (tracker id ``demo-<scenario>``, which names the scenario in the daemon's log);
 4. waits until the arm's ``ArmState`` shows each goal reached;
 5. writes the replay outputs (``OUT/replay/<scenario>``) and the reports with the arm's trajectory
    (``OUT/report/<scenario>``, index ``OUT/report/index.md``), prints a summary and stops the daemon.

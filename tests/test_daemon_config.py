@@ -149,6 +149,32 @@ def test_wrong_types_and_values_are_refused_by_name(text, words):
         assert word in str(info.value), str(info.value)
 
 
+KINOVA_USB = "[robot]\nbackend = 'kinova-usb'\n[kinova]\nlibrary_path = 'x.so'\n"
+KINOVA_ETH = ("[robot]\nbackend = 'kinova-ethernet'\n[kinova]\nlibrary_path = 'x.so'\n"
+              "[kinova.ethernet]\nlocal_ip = '10.0.0.2'\n")
+
+
+@pytest.mark.parametrize("base", [KINOVA_USB, KINOVA_ETH])
+@pytest.mark.parametrize("safety, words", [
+    ("max_speed_m_s = 0.02", ["[safety] max_speed_m_s = 0.02", "minimum of 0.04 m/s"]),
+    ("max_angular_speed_rad_s = 0.1", ["[safety] max_angular_speed_rad_s = 0.1", "minimum of 0.16 rad/s"]),
+])
+def test_kinova_refuses_speed_limits_below_the_firmware_minimum(base, safety, words):
+    """Kinova's firmware cannot go slower than 0.04 m/s / 0.16 rad/s (kinova-ros #84); the limit must
+    never be raised behind the user's back, so such a config is refused."""
+    with pytest.raises(ConfigError) as info:
+        config_from_text(base + f"[safety]\n{safety}\n", source="daemon.toml")
+    for word in ["daemon.toml", *words]:
+        assert word in str(info.value), str(info.value)
+    config = config_from_text(f"[safety]\n{safety}\n")  # the simulator can go that slowly
+    assert config.robot.backend == "sim"
+
+
+def test_kinova_accepts_speed_limits_at_the_firmware_minimum():
+    config = config_from_text(KINOVA_USB + "[safety]\nmax_speed_m_s = 0.04\nmax_angular_speed_rad_s = 0.16\n")
+    assert (config.safety.max_speed_m_s, config.safety.max_angular_speed_rad_s) == (0.04, 0.16)
+
+
 def test_kinova_library_path_is_relative_to_the_config_file(tmp_path):
     path = tmp_path / "etc" / "daemon.toml"
     path.parent.mkdir()

@@ -33,7 +33,7 @@ def vendor_calls(tmp_path) -> list[str]:
 def clean_env(monkeypatch, tmp_path):
     monkeypatch.setenv("KINOVA_FAKE_LOG", str(tmp_path / "calls.log"))
     for name in ("KINOVA_FAKE_SKIP_COMM_LAYER", "KINOVA_FAKE_INIT_CODE", "KINOVA_FAKE_RETRACT_TYPE",
-                 "KINOVA_FAKE_STUCK", "KINOVA_FAKE_HOME_MS", FAULT_ENV):
+                 "KINOVA_FAKE_STUCK", "KINOVA_FAKE_HOME_MS", "KINOVA_FAKE_POSE_ERROR_AT", FAULT_ENV):
         monkeypatch.delenv(name, raising=False)
     return monkeypatch
 
@@ -84,6 +84,31 @@ def test_a_crashing_or_hanging_worker_faults_stops_and_recovers(library, clean_e
             if out.state.goal_reached:
                 break
         assert out.state.goal_reached and out.state.position_m == pytest.approx(TARGET, abs=1e-4)
+    finally:
+        controller.stop_and_close("test over")
+
+
+def test_the_arm_is_homed_at_start_without_blocking_and_never_by_a_recovery(library, clean_env, tmp_path):
+    clean_env.setenv("KINOVA_FAKE_RETRACT_TYPE", "5")  # every worker's fake arm is away from Home
+    clean_env.setenv("KINOVA_FAKE_POSE_ERROR_AT", "3")  # read by the first worker only
+    controller, arm, clock = kinova_controller(library)
+    try:
+        out = run(controller, clock, CycleInput(liveliness=(alive(),)))
+        clean_env.delenv("KINOVA_FAKE_POSE_ERROR_AT")
+        assert out.ready and out.state.mode is ArmMode.HOMING  # connect returned; the worker homes
+        for _ in range(10**6):  # until the worker reports MoveHome done (a few ms of real time)
+            out = run(controller, clock)
+            if out.state.mode is not ArmMode.HOMING:
+                break
+        assert out.ready and out.state.mode is ArmMode.IDLE
+        out = run(controller, clock)  # the third pose read fails once: a USB hiccup
+        assert out.state.mode is ArmMode.FAULT and "1022" in out.state.detail
+        clock.t_s += 0.5  # the reconnect backoff
+        out = run(controller, clock)
+        assert out.ready and out.state.mode is not ArmMode.HOMING
+        calls = vendor_calls(tmp_path)
+        assert calls.count("InitAPI") == 2 and calls.count("MoveHome") == 1
+        assert calls.index("MoveHome") < len(calls) - calls[::-1].index("InitAPI") - 1  # before the recovery
     finally:
         controller.stop_and_close("test over")
 

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
 import pytest
-from kinova_fake.fake_raw import HOME_POSE, FakeRaw, LocalWorker, point_fields
+from kinova_fake.fake_raw import HOME_POSE, NORMAL_STANDBY, FakeRaw, LocalWorker, point_fields
 from scipy.spatial.transform import Rotation
 
 from robot_daemon.arm import Arm, ArmInitError, ArmOperationError, ArmUnavailable, MotionLimits, MotionStatus
@@ -71,18 +72,89 @@ def test_connect_of_a_homed_arm_does_not_move_it():
     assert snapshot.healthy and snapshot.status is MotionStatus.IDLE
 
 
-def test_connect_homes_an_arm_that_is_not_homed_with_the_long_timeout():
-    rig = Rig(FakeRaw(retract_type=5), home_timeout_s=60.0, call_timeout_s=1.5)
-    rig.arm.connect()
-    assert rig.raw.names() == CONNECT + HOME + ["GetCartesianPosition"]
-    timeouts = dict(rig.workers[0].timeouts)
+def test_connect_starts_homing_an_arm_away_from_home_without_waiting_for_it():
+    rig = Rig(FakeRaw(retract_type=NORMAL_STANDBY), home_timeout_s=60.0, call_timeout_s=1.5)
+    rig.arm.connect()  # returns while the worker runs MoveHome (in the fake: until release())
+    assert rig.raw.names() == CONNECT + ["GetCartesianPosition"]
+    worker = rig.workers[0]
+    assert worker.pending == "move_home"
+    timeouts = dict(worker.timeouts)
     assert timeouts["move_home"] == 60.0 and timeouts["read_pose"] == 1.5
+    snapshot = rig.arm.poll(0.0)
+    assert snapshot.healthy and snapshot.status is MotionStatus.HOMING
+    worker.release()
+    assert rig.arm.poll(1.0).status is MotionStatus.IDLE
+    assert rig.raw.names() == CONNECT + ["GetCartesianPosition"] + HOME + ["GetCartesianPosition"]
+
+
+def test_stop_works_while_connect_homes():
+    rig = Rig(FakeRaw(retract_type=NORMAL_STANDBY))
+    rig.arm.connect()
+    homing = rig.workers[0]
+    mark = rig.mark
+    rig.arm.stop()
+    assert not homing.alive and len(rig.workers) == 2
+    assert rig.calls_since(mark) == CONNECT + ["GetCartesianPosition"]  # a fresh start-up erases; no MoveHome
+    snapshot = rig.arm.poll(1.0)
+    assert snapshot.healthy and snapshot.status is MotionStatus.STOPPED
+
+
+def test_fingers_are_initialised_after_the_homing_at_connect():
+    rig = Rig(FakeRaw(retract_type=NORMAL_STANDBY), init_fingers=True, init_fingers_timeout_s=7.0)
+    rig.arm.connect()
+    assert rig.raw.names() == CONNECT + ["GetCartesianPosition"]
+    worker = rig.workers[0]
+    worker.release()
+    assert rig.arm.poll(1.0).status is MotionStatus.HOMING  # homed; InitFingers now blocks the worker
+    assert worker.pending == "init_fingers" and dict(worker.timeouts)["init_fingers"] == 7.0
+    worker.release()
+    assert rig.arm.poll(2.0).status is MotionStatus.IDLE
+    assert rig.raw.names() == CONNECT + ["GetCartesianPosition"] + HOME + [
+        "InitFingers", "SetCartesianControl", "GetCartesianPosition"]
 
 
 def test_connect_can_skip_homing_and_can_init_fingers():
-    rig = Rig(FakeRaw(retract_type=5), home_on_connect=False, init_fingers=True)
+    rig = Rig(FakeRaw(retract_type=NORMAL_STANDBY), home_on_connect=False, init_fingers=True)
     rig.arm.connect()
     assert rig.raw.names() == CONNECT + ["InitFingers", "SetCartesianControl", "GetCartesianPosition"]
+    assert rig.arm.poll(0.0).status is MotionStatus.IDLE
+
+
+def test_a_reconnect_after_a_fault_never_moves_the_arm(caplog):
+    """RetractType tells where the arm is, not whether it was homed since power-up: only the first
+    successful connect homes; a recovery warns instead (and leaves the fingers alone too)."""
+    rig = Rig(FakeRaw(), init_fingers=True)
+    rig.arm.connect()
+    assert rig.raw.names() == CONNECT + ["InitFingers", "SetCartesianControl", "GetCartesianPosition"]
+    rig.arm.move_to((0.35, -0.30, 0.30), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    rig.raw.pose = [0.35, -0.30, 0.30, 0.0, 0.0, 0.0]
+    assert rig.arm.poll(1.0).status is MotionStatus.REACHED
+    assert rig.raw.retract_type == NORMAL_STANDBY  # the goal took the arm away from Home
+    rig.raw.codes["GetCartesianPosition"] = [1022]  # one USB hiccup
+    assert not rig.arm.poll(2.0).healthy
+    with pytest.raises(ArmUnavailable):
+        rig.arm.stop()
+    mark = rig.mark
+    with caplog.at_level(logging.WARNING, logger="robot_daemon.kinova.kinova_arm"):
+        rig.arm.connect()
+    assert rig.calls_since(mark) == CONNECT + ["GetCartesianPosition"]
+    assert rig.workers[-1].pending is None and rig.arm.poll(3.0).status is MotionStatus.IDLE
+    assert any("not at Home" in r.getMessage() and "home command" in r.getMessage() for r in caplog.records)
+
+
+def test_the_first_successful_connect_homes_even_after_failed_attempts():
+    rig = Rig(FakeRaw(retract_type=NORMAL_STANDBY, codes={"InitAPI": [1015]}))
+    with pytest.raises(ArmUnavailable):
+        rig.arm.connect()
+    rig.arm.connect()
+    assert rig.workers[-1].pending == "move_home"
+    rig.workers[-1].release()
+    assert rig.arm.poll(0.0).status is MotionStatus.IDLE
+    rig.arm.close()
+    mark = rig.mark
+    rig.raw.retract_type = NORMAL_STANDBY
+    rig.arm.connect()  # not the first successful one
+    assert rig.calls_since(mark) == CONNECT + ["GetCartesianPosition"] and rig.workers[-1].pending is None
 
 
 def test_connect_is_idempotent(rig):
@@ -117,6 +189,49 @@ def test_close_stops_the_arm_and_is_idempotent(rig):
     assert not snapshot.healthy and snapshot.status is MotionStatus.STOPPED
 
 
+def test_close_while_homing_stops_the_arm_through_a_fresh_worker():
+    rig = Rig()
+    rig.arm.connect()
+    rig.raw.pose = [0.4, 0.0, 0.3, 0.0, 0.0, 0.0]
+    rig.arm.home()
+    homing = rig.workers[-1]
+    mark = rig.mark
+    rig.arm.close()
+    assert not homing.alive and len(rig.workers) == 2 and not rig.workers[-1].alive
+    # The new worker's start-up erases the FIFO; then it closes as usual. No MoveHome.
+    assert rig.calls_since(mark) == CONNECT + ["GetCartesianPosition", "EraseAllTrajectories", "StopControlAPI",
+                                               "CloseAPI"]
+    assert not rig.arm.poll(0.0).healthy
+
+
+def test_close_never_raises_even_when_the_stopping_worker_cannot_start():
+    rig = Rig()
+    rig.arm.connect()
+    rig.arm.home()
+    rig.raw.codes["InitAPI"] = [2002]
+    rig.arm.close()
+    assert not rig.workers[0].alive and not rig.workers[1].alive
+    assert not rig.arm.poll(0.0).healthy
+    rig.raw.codes.clear()
+    rig.arm.connect()
+    assert rig.arm.poll(1.0).healthy
+
+
+def test_close_after_the_worker_died_erases_the_fifo_it_left():
+    rig = Rig()
+    rig.arm.connect()
+    rig.arm.move_to((0.6, 0.0, 0.2), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    rig.workers[-1].die()
+    assert not rig.arm.poll(1.0).healthy
+    mark = rig.mark
+    rig.arm.close()
+    assert rig.calls_since(mark) == CONNECT + ["GetCartesianPosition", "EraseAllTrajectories", "StopControlAPI",
+                                               "CloseAPI"]
+    mark = rig.mark
+    rig.arm.close()
+    assert rig.calls_since(mark) == []
+
+
 def test_close_before_connect_and_context_manager():
     KinovaArm("/unused.so", worker_factory=lambda: None).close()
     rig = Rig()
@@ -144,14 +259,31 @@ def test_goal_orientation_travels_as_kinova_euler_xyz(rig):
 
 @pytest.mark.parametrize("limits, expected", [
     (MotionLimits(max_speed_m_s=0.5, max_angular_speed_rad_s=2.0), (0.2, 1.07)),
-    (MotionLimits(max_speed_m_s=0.01, max_angular_speed_rad_s=0.05), (0.04, 0.16)),
+    (MotionLimits(max_speed_m_s=0.04, max_angular_speed_rad_s=0.16), (0.04, 0.16)),
     (MotionLimits(max_speed_m_s=0.15, max_angular_speed_rad_s=0.9), (0.15, 0.9)),
 ])
-def test_speeds_are_clamped_into_the_firmware_ranges(rig, limits, expected):
+def test_speeds_above_the_firmware_maximum_are_lowered(rig, limits, expected):
     assert speeds_for_firmware(limits) == pytest.approx(expected)
     rig.arm.move_to((0.3, 0.0, 0.4), (1.0, 0.0, 0.0, 0.0), limits)
     fields = point_fields(rig.raw.payloads("SendAdvanceTrajectory")[-1])
     np.testing.assert_allclose(fields["Limitations"][:2], expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("limits, words", [
+    (MotionLimits(max_speed_m_s=0.02, max_angular_speed_rad_s=0.6), ["max_speed_m_s 0.02 m/s", "minimum 0.04"]),
+    (MotionLimits(max_speed_m_s=0.1, max_angular_speed_rad_s=0.1),
+     ["max_angular_speed_rad_s 0.1 rad/s", "minimum 0.16"]),
+])
+def test_speeds_below_the_firmware_minimum_are_refused_never_raised(rig, limits, words):
+    rig.arm.move_to((0.3, 0.0, 0.4), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    mark = rig.mark
+    with pytest.raises(ArmOperationError) as info:
+        rig.arm.move_to((0.3, 0.1, 0.4), (1.0, 0.0, 0.0, 0.0), limits)
+    for word in words:
+        assert word in str(info.value)
+    with pytest.raises(ArmOperationError):
+        speeds_for_firmware(limits)
+    assert rig.calls_since(mark) == []  # nothing sent, least of all a faster point
 
 
 def test_a_new_goal_erases_the_old_one_but_the_first_does_not(rig):
@@ -398,6 +530,48 @@ def test_a_refused_command_abandons_the_goal_but_keeps_the_arm(rig):
     rig.raw.codes["SendAdvanceTrajectory"] = [9999]  # the re-send is NACKed
     snapshot = rig.arm.poll(1.1)
     assert snapshot.healthy and snapshot.status is MotionStatus.STOPPED and "9999" in snapshot.detail
+
+
+@pytest.mark.parametrize("code", [2005, 9999])
+def test_a_refused_resend_halts_the_arm_because_the_goal_is_still_queued(rig, code):
+    rig.arm.move_to((0.35, -0.30, 0.30), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    rig.arm.poll(0.0)
+    rig.raw.codes["SendAdvanceTrajectory"] = [code]
+    rig.raw.pose[0] += 0.01
+    mark = rig.mark
+    snapshot = rig.arm.poll(0.2)
+    assert snapshot.healthy and snapshot.status is MotionStatus.STOPPED and str(code) in snapshot.detail
+    assert rig.calls_since(mark) == ["GetCartesianPosition", "SendAdvanceTrajectory"] + HALT
+    mark = rig.mark
+    rig.arm.move_to((0.3, -0.2, 0.45), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    assert rig.calls_since(mark) == ["SetCartesianControl", "SendAdvanceTrajectory"]  # the halt emptied the FIFO
+
+
+def test_a_refused_replacing_goal_or_finger_command_halts_the_queued_goal(rig):
+    rig.arm.move_to((0.35, -0.30, 0.30), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    rig.raw.codes["SendAdvanceTrajectory"] = [2100]
+    mark = rig.mark
+    with pytest.raises(ArmOperationError):
+        rig.arm.move_to((0.3, 0.1, 0.4), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    assert rig.calls_since(mark) == ["EraseAllTrajectories", "SetCartesianControl", "SendAdvanceTrajectory"] + HALT
+    rig.arm.move_to((0.35, -0.30, 0.30), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    rig.raw.codes["SendBasicTrajectory"] = [2100]
+    mark = rig.mark
+    with pytest.raises(ArmOperationError):
+        rig.arm.set_fingers((100.0, 100.0, 100.0))
+    assert rig.calls_since(mark)[-4:] == ["SendBasicTrajectory"] + HALT
+    assert rig.arm.poll(1.0).status is MotionStatus.STOPPED
+
+
+def test_a_refused_resend_whose_halt_fails_loses_the_arm(rig):
+    rig.arm.move_to((0.35, -0.30, 0.30), (1.0, 0.0, 0.0, 0.0), LIMITS)
+    rig.arm.poll(0.0)
+    rig.raw.codes["SendAdvanceTrajectory"] = [2005]
+    rig.raw.codes["StopControlAPI"] = [9999]
+    snapshot = rig.arm.poll(0.2)
+    assert not snapshot.healthy and snapshot.status is MotionStatus.STOPPED and "StopControlAPI" in snapshot.detail
+    with pytest.raises(ArmUnavailable):
+        rig.arm.move_to((0.3, -0.2, 0.45), (1.0, 0.0, 0.0, 0.0), LIMITS)
 
 
 def test_a_failing_halt_loses_the_arm(rig):

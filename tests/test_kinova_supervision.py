@@ -62,6 +62,11 @@ def poll_until(arm, status, *, t0=0.0, max_polls=200):
     return snapshot
 
 
+def last_start(calls: list[str]) -> int:
+    """Where the last worker's start-up begins in the call log."""
+    return len(calls) - 1 - calls[::-1].index("GetAPIVersion")
+
+
 # --- the worker as a process ------------------------------------------------------------------------------------
 
 
@@ -69,8 +74,9 @@ def test_end_to_end_connect_home_move_close(usb_path, log, monkeypatch):
     monkeypatch.setenv("KINOVA_FAKE_RETRACT_TYPE", "5")
     arm = make_arm(usb_path)
     arm.connect()  # succeeds only because the worker's LD_LIBRARY_PATH lets InitAPI dlopen the comm layer
-    assert names(log())[:15] == START + ["GetQuickStatus", "StopControlAPI", "EraseAllTrajectories",
-                                         "StartControlAPI", "MoveHome"]
+    assert poll_until(arm, MotionStatus.IDLE).status is MotionStatus.IDLE  # homed
+    assert names(log())[:16] == START + ["GetCartesianPosition", "GetQuickStatus", "StopControlAPI",
+                                         "EraseAllTrajectories", "StartControlAPI", "MoveHome"]
     arm.move_to((0.3, -0.2, 0.45), (1.0, 0.0, 0.0, 0.0), LIMITS)
     snapshot = poll_until(arm, MotionStatus.REACHED)
     assert snapshot.healthy and snapshot.status is MotionStatus.REACHED
@@ -207,15 +213,52 @@ def test_hanging_call_times_out_kills_the_worker_and_a_new_one_recovers(usb_path
     arm.close()
 
 
-def test_move_home_that_never_returns_fails_connect_with_a_timeout(usb_path, log, monkeypatch):
+def test_move_home_that_never_returns_at_connect_loses_the_arm_after_its_timeout(usb_path, log, monkeypatch):
     monkeypatch.setenv("KINOVA_FAKE_RETRACT_TYPE", "5")
     monkeypatch.setenv(FAULT_ENV, "hang:MoveHome")
     arm = make_arm(usb_path, home_timeout_s=1.0)
-    with pytest.raises(ArmTimeout) as info:
-        arm.connect()
-    assert info.value.function == "MoveHome" and "1.0 s" in str(info.value)
-    assert not arm.poll(0.0).healthy
+    arm.connect()
+    pid = arm._worker.pid
+    snapshot = poll_until(arm, None, max_polls=10**6)  # until unhealthy
+    assert not snapshot.healthy and snapshot.status is MotionStatus.STOPPED
+    assert "ArmTimeout" in snapshot.detail and "MoveHome" in snapshot.detail and "1.0 s" in snapshot.detail
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # killed and reaped
     arm.close()
+
+
+def test_connect_does_not_wait_for_homing_and_stop_interrupts_it(usb_path, log, monkeypatch):
+    monkeypatch.setenv("KINOVA_FAKE_RETRACT_TYPE", "5")
+    monkeypatch.setenv("KINOVA_FAKE_HOME_MS", "30000")
+    arm = make_arm(usb_path)
+    arm.connect()  # returns while the worker is blocked in MoveHome for 30 s
+    assert arm.poll(0.0).status is MotionStatus.HOMING
+    first = arm._worker.pid
+    arm.stop()
+    assert arm._worker.pid != first
+    with pytest.raises(ProcessLookupError):
+        os.kill(first, 0)
+    calls = names(log())  # the killed worker may or may not have reached MoveHome; the new one never calls it
+    assert calls.count("InitAPI") == 2 and calls[last_start(calls):] == START + ["GetCartesianPosition"]
+    snapshot = arm.poll(1.0)
+    assert snapshot.healthy and snapshot.status is MotionStatus.STOPPED
+    arm.close()
+
+
+def test_close_while_homing_erases_the_trajectory_before_closing(usb_path, log, monkeypatch):
+    monkeypatch.setenv("KINOVA_FAKE_HOME_MS", "30000")
+    arm = make_arm(usb_path)
+    arm.connect()
+    arm.home()
+    assert arm.poll(0.0).status is MotionStatus.HOMING
+    first = arm._worker.pid
+    arm.close()
+    with pytest.raises(ProcessLookupError):
+        os.kill(first, 0)
+    calls = names(log())
+    assert calls.count("InitAPI") == 2 and calls[last_start(calls):] == START + [
+        "GetCartesianPosition", "EraseAllTrajectories", "StopControlAPI", "CloseAPI"]
+    assert not arm.poll(1.0).healthy
 
 
 def test_stop_during_a_blocking_move_home_restarts_the_worker(usb_path, log, monkeypatch):

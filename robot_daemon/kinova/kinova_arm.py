@@ -3,8 +3,12 @@
 Every vendor call runs in the supervised worker (``client.WorkerProcess``) with a timeout. A worker that
 crashes or hangs is killed, reported (``ArmUnavailable`` / ``ArmTimeout``, or ``healthy=False`` from
 ``poll``), and the arm is treated as stopped; ``connect()`` starts a new worker, and so does the first
-``stop()`` after such a failure, because the firmware keeps executing its trajectory FIFO after the
-worker died and only a fresh ``InitAPI`` + ``EraseAllTrajectories`` stops it.
+``stop()`` or ``close()`` after such a failure, because the firmware keeps executing its trajectory FIFO
+after the worker died and only a fresh ``InitAPI`` + ``EraseAllTrajectories`` stops it.
+
+The arm moves by itself only once: the first successful ``connect()`` of a ``KinovaArm`` homes an arm
+that is not at Home (kinova-ros does so at driver start). A later ``connect()`` is a recovery after a
+fault, and a recovery never moves the arm.
 
 Liveness comes from getters only: with no arm attached the vendor setters still report success, so
 every ``poll`` reads ``GetCartesianPosition`` and any failure makes the arm unhealthy.
@@ -67,15 +71,26 @@ class EthernetSettings:
 
 
 def speeds_for_firmware(limits: MotionLimits) -> tuple[float, float]:
-    """(m/s, rad/s) for ``Limitations.speedParameter1/2``, clamped into the ranges the firmware accepts.
+    """(m/s, rad/s) for ``Limitations.speedParameter1/2``: the limits, lowered to the firmware's maximum.
 
-    The firmware refuses speeds below 0.04 m/s / 0.16 rad/s, so a lower limit is raised to that minimum.
+    Raises
+    ------
+    ValueError
+        A limit is not positive and finite.
+    ArmOperationError
+        A limit is below the firmware's minimum (0.04 m/s, 0.16 rad/s). The firmware refuses slower
+        points, and raising the limit would move the arm faster than asked.
     """
     speeds = (float(limits.max_speed_m_s), float(limits.max_angular_speed_rad_s))
     if not all(math.isfinite(s) and s > 0 for s in speeds):
         raise ValueError(f"speed limits must be positive and finite, got {speeds}")
     (t_lo, t_hi), (o_lo, o_hi) = firmware.TRANSLATION_SPEED_RANGE_M_S, firmware.ORIENTATION_SPEED_RANGE_RAD_S
-    return min(max(speeds[0], t_lo), t_hi), min(max(speeds[1], o_lo), o_hi)
+    for name, value, minimum, unit in (("max_speed_m_s", speeds[0], t_lo, "m/s"),
+                                       ("max_angular_speed_rad_s", speeds[1], o_lo, "rad/s")):
+        if value < minimum:
+            raise ArmOperationError(f"{name} {value:g} {unit} is below the Kinova firmware's minimum {minimum:g} "
+                                    f"{unit}; the arm cannot move that slowly, so the goal is refused")
+    return min(speeds[0], t_hi), min(speeds[1], o_hi)
 
 
 def _check_vector(values, count: int, name: str) -> tuple[float, ...]:
@@ -108,10 +123,12 @@ class KinovaArm:
     layout_override
         For a library whose sha256 is unknown: the layout the user vouches it has (``"kinova-ros-7dof"``).
     home_on_connect
-        ``MoveHome`` during ``connect()`` when the arm is not homed (cartesian control needs it once
-        after power-up). The arm moves.
+        Home the arm after the first successful ``connect()`` of this object when it is not at Home
+        (cartesian control needs one homing after power-up). The arm moves. ``connect()`` returns at
+        once and ``poll`` reports HOMING until it is home; a later ``connect()`` (a recovery) never homes.
     init_fingers
-        ``InitFingers`` during ``connect()`` (the fingers open fully).
+        ``InitFingers`` at the first successful ``connect()`` (the fingers open fully), after its homing
+        when there is one.
     home_settle_s
         Pause between stopping the arm and ``MoveHome`` (kinova-ros waits 1 s).
     call_timeout_s, home_timeout_s, init_fingers_timeout_s, startup_timeout_s
@@ -162,8 +179,9 @@ class KinovaArm:
         self._detail = "not connected"
         self._goal: _ActiveGoal | None = None
         self._fifo_dirty = False  # points may be queued in the firmware; a new goal must erase them first
-        self._stop_should_restart = False  # the worker died: the next stop() restarts it to erase the FIFO
-        self._warned_speed_raise = False
+        self._stop_should_restart = False  # the worker died: the next stop()/close() restarts it to erase the FIFO
+        self._connected_before = False  # a connect() succeeded once: later ones are recoveries and never home
+        self._init_fingers_after_home = False
 
     # --- Arm protocol ---------------------------------------------------------------------------------------
 
@@ -174,15 +192,33 @@ class KinovaArm:
             return None if self._device is None else dict(self._device)
 
     def connect(self) -> None:
-        """Start a worker, initialise the API, select the arm, home it if needed. Idempotent."""
+        """Start a worker, initialise the API and select the arm. Idempotent.
+
+        The first successful connect homes an arm that is not at Home (``home_on_connect``) the way
+        ``home()`` does, without waiting for it: ``poll`` reports HOMING meanwhile and ``stop()`` works.
+        A later connect (a recovery) never moves the arm, nor the fingers; it only warns when the arm is
+        not at Home.
+        """
         with self._lock:
             if self._worker is not None and self._worker.alive:
                 return
-            self._start_worker(home=self._home_on_connect, init_fingers=self._init_fingers)
+            first = not self._connected_before  # kinova-ros homes and opens the hand at driver start only
+            self._start_worker(home=self._home_on_connect and first, init_fingers=self._init_fingers and first)
 
     def close(self) -> None:
-        """Stop the arm and end the worker (idempotent; never raises)."""
+        """Stop the arm and end the worker (idempotent; never raises).
+
+        A worker blocked in ``MoveHome`` cannot take the close request and the firmware would go on
+        homing, so it is replaced first by a fresh one, whose start-up erases the FIFO (as ``stop()`` does);
+        so is a worker that died, whose FIFO the firmware would go on executing.
+        """
         with self._lock:
+            if (self._worker is not None and self._worker.pending is not None) or (
+                    self._worker is None and self._stop_should_restart):
+                try:
+                    self._restart_to_stop("close")
+                except ArmError as exc:
+                    log.error("Kinova close could not restart the worker to stop the arm: %s", exc)
             worker, self._worker = self._worker, None
             self._goal = None
             self._fifo_dirty = False
@@ -199,6 +235,7 @@ class KinovaArm:
             if worker is None:
                 return self._snapshot(t_monotonic_s, healthy=False)
             if worker.pending is not None:
+                done_op = worker.pending
                 try:
                     done, _ = worker.poll_pending()
                 except ArmError as exc:
@@ -206,7 +243,16 @@ class KinovaArm:
                     return self._snapshot(t_monotonic_s, healthy=False)
                 if not done:
                     return self._snapshot(t_monotonic_s)
-                log.info("Kinova arm is home")
+                if self._init_fingers_after_home:
+                    self._init_fingers_after_home = False
+                    log.info("Kinova arm is home; InitFingers")
+                    try:
+                        worker.submit("init_fingers", timeout_s=self._init_fingers_timeout_s)
+                    except ArmError as exc:
+                        self._lose(exc)
+                        return self._snapshot(t_monotonic_s, healthy=False)
+                    return self._snapshot(t_monotonic_s)
+                log.info("Kinova arm is %s", "home" if done_op == "move_home" else "ready (fingers initialised)")
                 self._status, self._detail = MotionStatus.IDLE, ""
             try:
                 self._read_pose(worker)
@@ -221,16 +267,16 @@ class KinovaArm:
             return self._snapshot(t_monotonic_s)
 
     def move_to(self, position_m, orientation_wxyz, limits: MotionLimits) -> None:
-        """Send a cartesian goal (replacing any active one); progress shows in later ``poll`` results."""
+        """Send a cartesian goal (replacing any active one); progress shows in later ``poll`` results.
+
+        Limits below the firmware's minimum speeds raise ``ArmOperationError`` and send nothing: the arm
+        never moves faster than asked. Limits above its maximum are lowered to it.
+        """
         position = _check_vector(position_m, 3, "position_m")
         R = matrix_from_quat(check_unit_quat(orientation_wxyz, name="orientation_wxyz"))
         if not isinstance(limits, MotionLimits):
             raise ValueError(f"limits must be a MotionLimits, got {type(limits).__name__}")
         speeds = speeds_for_firmware(limits)
-        if speeds[0] > limits.max_speed_m_s and not self._warned_speed_raise:
-            self._warned_speed_raise = True
-            log.warning("Kinova firmware refuses speeds below %.2f m/s; %.3f m/s raised to it", speeds[0],
-                        limits.max_speed_m_s)
         pose = [*position, *(float(a) for a in euler_xyz_from_matrix(R))]
         with self._lock:
             worker = self._require_worker("move_to")
@@ -251,16 +297,10 @@ class KinovaArm:
         """
         with self._lock:
             worker = self._worker
-            if worker is None and self._stop_should_restart:
-                self._stop_should_restart = False
-                self._start_worker(home=False, init_fingers=False)
-            elif worker is None:
+            if worker is None and not self._stop_should_restart:
                 raise ArmUnavailable(f"Kinova arm not connected ({self._detail}); nothing to stop")
-            elif worker.pending is not None:
-                log.warning("Kinova stop requested while homing: killing the blocked worker and restarting it")
-                worker.kill()
-                self._worker = None
-                self._start_worker(home=False, init_fingers=False)
+            if worker is None or worker.pending is not None:
+                self._restart_to_stop("stop")
             else:
                 self._call(worker, "halt")
             self._goal = None
@@ -274,15 +314,7 @@ class KinovaArm:
             worker = self._require_worker("home")
             if worker.pending is not None:
                 return
-            self._goal = None
-            self._fifo_dirty = False
-            try:
-                worker.submit("move_home", {"settle_s": self._home_settle_s},
-                              timeout_s=self._home_timeout_s + self._home_settle_s)
-            except ArmError as exc:
-                self._lose(exc)
-                raise
-            self._status, self._detail = MotionStatus.HOMING, ""
+            self._submit_home(worker)
 
     def set_fingers(self, fingers) -> None:
         """Move the fingers (0 open … 6800 closed, clamped) while the arm holds its commanded pose."""
@@ -308,20 +340,20 @@ class KinovaArm:
     # --- internals ------------------------------------------------------------------------------------------
 
     def _start_worker(self, *, home: bool, init_fingers: bool) -> None:
+        """A new worker through start-up (which erases the FIFO); ``home``: start homing (not waiting for
+        it) when the arm is not at Home, then ``init_fingers`` once it is."""
         self._discard_worker()
         self._status, self._detail = MotionStatus.STOPPED, "connecting"
+        self._init_fingers_after_home = False
         worker = self._worker_factory()
         try:
             worker.start()
             args = {"serial_prefix": self._serial_prefix,
                     "ethernet": None if self._ethernet is None else asdict(self._ethernet)}
             device = worker.call("start", args, timeout_s=self._startup_timeout_s)
-            if home and device["quick_status"]["RetractType"] != _READY_STANDBY:
-                log.info("Kinova arm %s is not homed (RetractType %d): MoveHome", device["serial"],
-                         device["quick_status"]["RetractType"])
-                worker.call("move_home", {"settle_s": self._home_settle_s},
-                            timeout_s=self._home_timeout_s + self._home_settle_s)
-            if init_fingers:
+            retract_type = device["quick_status"]["RetractType"]
+            at_home = retract_type == _READY_STANDBY
+            if init_fingers and (at_home or not home):
                 worker.call("init_fingers", timeout_s=self._init_fingers_timeout_s)
             self._read_pose(worker)
         except BaseException as exc:
@@ -336,6 +368,33 @@ class KinovaArm:
         self._status, self._detail = MotionStatus.IDLE, ""
         log.info("Kinova arm connected: serial %s, model %s, firmware %s, API %s", device["serial"], device["model"],
                  ".".join(map(str, device["firmware"])), ".".join(map(str, device["api_version"])))
+        if not at_home and home:
+            log.info("Kinova arm %s is not at Home (RetractType %d): homing it", device["serial"], retract_type)
+            self._submit_home(worker)
+            self._init_fingers_after_home = init_fingers
+        elif not at_home:
+            log.warning("Kinova arm %s is not at Home (RetractType %d) and is not homed automatically; a home "
+                        "command homes it", device["serial"], retract_type)
+        self._connected_before = True
+
+    def _restart_to_stop(self, why: str) -> None:
+        """Replace a worker that is blocked (homing) or dead by a fresh one, whose start-up erases the FIFO."""
+        if self._worker is not None:
+            log.warning("Kinova %s requested during %s: killing the blocked worker and restarting it", why,
+                        self._worker.pending)
+        self._stop_should_restart = False
+        self._start_worker(home=False, init_fingers=False)
+
+    def _submit_home(self, worker) -> None:
+        self._goal = None
+        self._fifo_dirty = False
+        try:
+            worker.submit("move_home", {"settle_s": self._home_settle_s},
+                          timeout_s=self._home_timeout_s + self._home_settle_s)
+        except ArmError as exc:
+            self._lose(exc)
+            raise
+        self._status, self._detail = MotionStatus.HOMING, ""
 
     def _discard_worker(self) -> None:
         if self._worker is not None:
@@ -354,7 +413,7 @@ class KinovaArm:
             return worker.call(op, args, timeout_s=self._call_timeout_s)
         except ArmOperationError as exc:
             if refusable and worker.alive:
-                self._abandon_goal(exc)
+                self._abandon_goal(worker, exc)
             else:
                 self._lose(exc)
             raise
@@ -362,10 +421,19 @@ class KinovaArm:
             self._lose(exc)
             raise
 
-    def _abandon_goal(self, exc: ArmError) -> None:
+    def _abandon_goal(self, worker, exc: ArmError) -> None:
+        """A refused command ends the goal. Its earlier points may still be queued in the firmware, which
+        would go on executing them, so the arm is halted; if even that fails the arm is lost."""
         self._goal = None
-        self._status, self._detail = MotionStatus.STOPPED, f"command refused: {exc}"
         log.warning("Kinova command refused: %s", exc)
+        if self._fifo_dirty:
+            try:
+                worker.call("halt", timeout_s=self._call_timeout_s)
+            except ArmError as halt_exc:
+                self._lose(halt_exc)
+                return
+            self._fifo_dirty = False
+        self._status, self._detail = MotionStatus.STOPPED, f"command refused: {exc}"
 
     def _lose(self, exc: ArmError) -> None:
         """Any failure: the arm is treated as stopped and must be reconnected."""

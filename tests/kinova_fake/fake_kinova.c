@@ -12,10 +12,12 @@
  *   KINOVA_FAKE_SKIP_COMM_LAYER=1   do not dlopen the comm layer
  *   KINOVA_FAKE_INIT_CODE=<n>       InitAPI's return code (1015 = library fine, no arm)
  *   KINOVA_FAKE_SERIALS=a,b         serial numbers GetDevices reports (default one arm)
- *   KINOVA_FAKE_RETRACT_TYPE=<n>    QuickStatus.RetractType at start (1 = homed)
+ *   KINOVA_FAKE_RETRACT_TYPE=<n>    QuickStatus.RetractType at start (1 = at Home; it becomes 5 once a
+ *                                   goal moves the arm away from Home, 1 again after MoveHome)
  *   KINOVA_FAKE_STEP_M=<m>          how far the arm moves per GetCartesianPosition call (default 0.02)
  *   KINOVA_FAKE_STUCK=1             the arm never moves (an unreachable goal)
  *   KINOVA_FAKE_HOME_MS=<ms>        how long MoveHome blocks
+ *   KINOVA_FAKE_POSE_ERROR_AT=<n>   the n-th GetCartesianPosition call returns 1022 (a USB hiccup)
  *   KINOVA_FAKE_LOG=<path>          append "<function> <hex of received bytes>" per call
  */
 #include <dlfcn.h>
@@ -189,7 +191,8 @@ int fake_call_bytes(int i, unsigned char *out, int capacity) {
 
 /* --- a very simple arm -------------------------------------------------------------------------------------- */
 
-enum { OK = 1, NO_DEVICE_FOUND = 1015, NOT_INITIALIZED = 1010, LOAD_COMM_DLL = 2002, API_NOT_INITIALIZED = 2101 };
+enum { READY_STANDBY = 1, NORMAL_STANDBY = 5 }; /* QuickStatus.RetractType: at Home / anywhere else */
+enum { OK = 1, COMM_TIMEOUT = 1022, NO_DEVICE_FOUND = 1015, NOT_INITIALIZED = 1010, LOAD_COMM_DLL = 2002, API_NOT_INITIALIZED = 2101 };
 static const float HOME[6] = {0.2123f, -0.2572f, 0.5096f, 1.6377f, 1.1132f, 0.1341f};
 
 static int api_state; /* 0 closed, 1 initialised with an arm, 2 initialised without an arm */
@@ -209,11 +212,11 @@ static int init_api(void) {
     int code = env_int("KINOVA_FAKE_INIT_CODE", OK);
     if (code != OK && code != NO_DEVICE_FOUND) return code;
     api_state = code == OK ? 1 : 2;
-    retract_type = env_int("KINOVA_FAKE_RETRACT_TYPE", 1);
+    retract_type = env_int("KINOVA_FAKE_RETRACT_TYPE", READY_STANDBY);
     control_type = 0;
     has_target = 0;
     memcpy(pose, HOME, sizeof pose);
-    if (retract_type != 1) pose[2] = 0.30f; /* somewhere else than home */
+    if (retract_type != READY_STANDBY) pose[2] = 0.30f; /* somewhere else than home */
     memset(fingers, 0, sizeof fingers);
     return code;
 }
@@ -312,6 +315,7 @@ static void advance(void) {
         float limit = i < 3 ? step : 5.0f * step; /* radians per call for the angles */
         float d = target[i] - pose[i];
         pose[i] += fabsf(d) <= limit ? d : copysignf(limit, d);
+        if (fabsf(pose[i] - HOME[i]) > 1e-3f) retract_type = NORMAL_STANDBY;
     }
 }
 
@@ -326,8 +330,10 @@ static void write_position(CartesianPosition *out, const float p[6]) {
 }
 
 int API(GetCartesianPosition)(CartesianPosition *response) {
+    static int reads;
     record("GetCartesianPosition", response, (int)sizeof *response); /* what the caller handed us */
     int code = getter_code();
+    if (code == OK && ++reads == env_int("KINOVA_FAKE_POSE_ERROR_AT", 0)) code = COMM_TIMEOUT;
     if (code != OK) return code; /* like the real library: output left untouched */
     advance();
     write_position(response, pose);
@@ -372,7 +378,7 @@ int API(MoveHome)(void) {
     nanosleep(&t, NULL);
     memcpy(pose, HOME, sizeof pose);
     has_target = 0;
-    retract_type = 1;
+    retract_type = READY_STANDBY;
     control_type = 0;
     return OK;
 }

@@ -13,6 +13,7 @@ from robot_daemon.kinova.raw import error_from_code
 from robot_daemon.kinova.worker import KinovaSession
 
 HOME_POSE = [0.2123, -0.2572, 0.5096, 1.6377, 1.1132, 0.1341]
+READY_STANDBY, NORMAL_STANDBY = 1, 5  # QuickStatus.RetractType: at Home / anywhere else in the workspace
 
 
 class FakeRaw:
@@ -20,7 +21,9 @@ class FakeRaw:
 
     ``codes`` maps a function name to the return codes of its successive calls (then 1). ``calls``
     records ``(name, bytes received)``: by-value structs and the content of pointed-to structs.
-    The arm does not move by itself: tests set ``pose``.
+    The arm does not move by itself: tests set ``pose``. As on the real arm, ``retract_type`` becomes
+    NORMAL_STANDBY once a cartesian goal away from Home is sent (it takes the arm away), READY_STANDBY
+    after ``MoveHome``.
     """
 
     def __init__(self, *, serials=("PJ00900006509031-0",), devices_result=1, retract_type=1, control_type=0,
@@ -101,9 +104,16 @@ class FakeRaw:
 
     def SendBasicTrajectory(self, point):
         self._enter("SendBasicTrajectory", bytes(point))
+        self._leave_home_for(point)
 
     def SendAdvanceTrajectory(self, point):
         self._enter("SendAdvanceTrajectory", bytes(point))
+        self._leave_home_for(point)
+
+    def _leave_home_for(self, point):
+        fields = point_fields(bytes(point))
+        if fields["Type"] == 1 and max(abs(a - b) for a, b in zip(fields["Cartesian"], HOME_POSE)) > 1e-3:
+            self.retract_type = NORMAL_STANDBY
 
     def GetCartesianPosition(self, position_ref):
         self._enter("GetCartesianPosition")
@@ -127,7 +137,7 @@ class FakeRaw:
     def MoveHome(self):
         self._enter("MoveHome")
         self.pose = list(HOME_POSE)
-        self.retract_type = 1
+        self.retract_type = READY_STANDBY
 
     def InitFingers(self):
         self._enter("InitFingers")

@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from pupil_plugin.recording import RecordingWriter
 from pupil_plugin.recording.info import InfoFileError, RecordingInfo, read_info, write_info
 
 PUPIL_INFO = {
@@ -71,7 +72,6 @@ def test_optional_keys_default_like_pupil(tmp_path):
     ({"duration_s": None}, "duration_s"),
     ({"start_time_synced_s": 4567}, "start_time_synced_s must be a JSON float"),  # Pupil refuses ints too
     ({"start_time_system_s": float("nan")}, "finite"),
-    ({"duration_s": -1.0}, "duration_s"),
     ({"recording_uuid": "not-a-uuid"}, "recording_uuid"),
     ({"meta_version": "1.16"}, "2.x"),
     ({"meta_version": "two"}, "meta_version"),
@@ -81,6 +81,28 @@ def test_invalid_values_name_the_key(tmp_path, change, needle):
     write_json(tmp_path, {**PUPIL_INFO, **change})
     with pytest.raises(InfoFileError, match=needle):
         read_info(tmp_path)
+
+
+@pytest.mark.parametrize("duration_s", [-4990.0, -0.5, 0.0])
+def test_negative_duration_is_read_as_player_reads_it(tmp_path, duration_s):
+    # Capture writes stop − start in Pupil time: negative after Pupil Remote "T" set the clock back mid-recording,
+    # and Pupil 3.6's validator only asks for a float
+    write_json(tmp_path, {**PUPIL_INFO, "duration_s": duration_s})
+    assert read_info(tmp_path).duration_s == duration_s
+
+
+@pytest.mark.parametrize("duration_s", [float("nan"), float("-inf"), -3])
+def test_duration_must_still_be_a_finite_float(tmp_path, duration_s):
+    write_json(tmp_path, {**PUPIL_INFO, "duration_s": duration_s})
+    with pytest.raises(InfoFileError, match="duration_s"):
+        read_info(tmp_path)
+
+
+def test_our_writer_never_writes_a_negative_duration(tmp_path):
+    with RecordingWriter(tmp_path / "rec", start_time_system_s=1.7e9, start_time_synced_s=5000.0,
+                         system_info="x") as rec:
+        rec.close(end_time_synced_s=10.0)  # Pupil time set back during the recording
+    assert read_info(tmp_path / "rec").duration_s == 0.0
 
 
 @pytest.mark.parametrize("key", ["meta_version", "recording_uuid", "start_time_synced_s", "duration_s",

@@ -4,6 +4,10 @@ Pupil Player validates it with ``pupil_recording/info/recording_info_2_3.py``: t
 (an integer fails there), the uuid must parse, versions must be version strings. We check the same things, plus
 finiteness, and say which key is wrong. The file is JSON with ``indent=4`` and sorted keys.
 
+``duration_s`` may be negative: Capture writes (Pupil time at stop − ``start_time_synced_s``), so a recording
+during which Pupil time was set back (Pupil Remote ``T``) has a negative one, and Player opens it. We
+read it as it is; :class:`~.writer.RecordingWriter` never writes one below 0.
+
 Clocks: ``start_time_synced_s`` is Pupil time, ``start_time_system_s`` is Unix time of the same instant, so
 ``t_unix_s = t_pupil_s + (start_time_system_s - start_time_synced_s)``.
 """
@@ -90,7 +94,8 @@ class RecordingInfo:
     start_time_synced_s : float
         Pupil time (s) of the same instant.
     duration_s : float
-        Length of the recording in seconds (≥ 0).
+        Pupil time at the end minus ``start_time_synced_s`` (s); negative when Pupil time was set back during the
+        recording (module docstring).
     recording_uuid : str
         A UUID string; a fresh uuid4 by default.
     recording_software_version : str
@@ -119,8 +124,6 @@ class RecordingInfo:
                 raise ValueError(f"{key} must be a number of seconds, got {value!r}")
             object.__setattr__(self, key, float(value))
             _check_float(key, getattr(self, key))
-        if self.duration_s < 0:
-            raise ValueError(f"duration_s must be >= 0, got {self.duration_s}")
         try:
             uuid_module.UUID(_check_str("recording_uuid", self.recording_uuid))
         except ValueError as exc:

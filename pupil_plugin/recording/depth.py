@@ -12,9 +12,10 @@ or, by writers without the ``zstandard`` package (and in recordings made before 
 
 plus ``depth_timestamps.npy`` (float64, index-aligned, written on close like every Pupil stream). Pixel value
 ``v`` means ``v * depth_unit_m`` metres along the camera's optical axis (z, not range); ``0`` means "no depth".
-Frames are independent PNGs, so frame *i* is one seek and one decode (random access); each record carries its own
-unit and size, so a file cut short still describes itself, and Pupil's own ``load_pldata_file(rec_dir, "depth")``
-reads it. Reading needs numpy, msgpack and cv2, and ``zstandard`` for ``zstd16`` records.
+Every record is an independent frame (one Zstandard frame or one PNG), so frame *i* is one seek and one decode
+(random access); each record carries its own unit and size, so a file cut short still describes itself, and Pupil's
+own ``load_pldata_file(rec_dir, "depth")`` reads it. Decoding a ``zstd16`` record needs ``zstandard``, a ``png16``
+record cv2; this module imports cv2 in any case (PNG coding, the upsampling of coarse records).
 """
 
 from __future__ import annotations

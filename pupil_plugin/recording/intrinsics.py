@@ -81,7 +81,8 @@ def read_intrinsics(path) -> IntrinsicsFile:
     FileNotFoundError
         When ``path`` does not exist.
     DecodeError
-        When the file is not a msgpack map, or has no integer ``version`` ≥ 1 (Pupil discards those).
+        When the file is not a msgpack map, or has no integer ``version`` ≥ 1 (Pupil uses such a file once, then
+        renames it).
     """
     path = Path(path)
     data = _load_raw(path)
@@ -89,7 +90,8 @@ def read_intrinsics(path) -> IntrinsicsFile:
     if isinstance(version, bool) or not isinstance(version, int):
         raise DecodeError(f"{path.name} has no integer 'version' (got {version!r})")
     if version < INTRINSICS_VERSION:
-        raise DecodeError(f"{path.name} has deprecated version {version}; Pupil ignores it")
+        raise DecodeError(f"{path.name} has deprecated version {version}: Pupil still uses its entries for the "
+                          f"session, renames it to {path.name}.deprecated.v{version} and asks to recalculate them")
     by_size, damage = {}, []
     for key, entry in data.items():
         if key == "version":

@@ -103,6 +103,8 @@ class Gaze_Robot_Control(Plugin):
     icon_chr = "R"
     app_name = "capture"
     subscribes_openness = True
+    #: Longest a world frame waits (frame time) for eye samples still on their way from the eye processes.
+    frame_hold_s = 0.1
 
     @classmethod
     def parse_pretty_class_name(cls) -> str:
@@ -247,7 +249,7 @@ class Gaze_Robot_Control(Plugin):
         self._config, self._config_error = config, ""
         pipeline = Pipeline(config, tracker_id=self.settings.tracker_id,
                             unix_minus_pupil_s=self._unix_minus_pupil_s())
-        self._runner = PipelineRunner(pipeline, threaded=self._threaded())
+        self._runner = PipelineRunner(pipeline, threaded=self._threaded(), hold_s=self.frame_hold_s)
         self._frame_t = -math.inf
         self._broadcast_openness_params()
 

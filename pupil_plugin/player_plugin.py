@@ -4,8 +4,11 @@ The same class body as the Capture plugin (:class:`~pupil_plugin.capture_plugin.
 Player's inputs:
 
 - the world frame is ``events["frame"]`` (Player's ``File_Source``); Player hands the same frame again while
-  paused, so the pipeline is fed only when the frame index changes, and a seek (any jump other than the next
-  frame) restarts it — the replay's pipeline would not see time run backwards either;
+  paused, so the pipeline is fed only when the frame index changes. Playback faster than 1x (or a slow loop
+  iteration) skips frames: that is a gap in the world frames, and the gaze of the skipped frames' windows is read
+  from ``g_pool.gaze_positions`` so the fixation and blink state carries on. Only a seek — a jump backwards or
+  more than ``SEEK_GAP_S`` of recording time forwards — restarts the pipeline (the replay's pipeline would not
+  see time run backwards either), fed ``PREROLL_S`` of openness and gaze before the new frame;
 - depth is read from the recording's ``depth.pldata`` (``DepthReader.nearest`` the frame's time, within half a
   frame interval) and also put into ``events["depth_frame"]`` for other plugins;
 - ``events["gaze"]`` is Player's numpy array of ``Serialized_Dict`` for the frame's window (not a list of dicts),
@@ -14,7 +17,8 @@ Player's inputs:
   the samples between the previous frame and this one; without it no blink can be detected, and the menu says so
   (``gaze-robot replay`` can compute openness from the eye videos);
 - Unix time of the recording from ``info.player.json`` (``g_pool.get_timestamp()`` is 0.0 in Player);
-- the pipeline always runs inside the loop (every frame processed, deterministic);
+- the pipeline always runs inside the loop and releases each frame at once (Player's inputs up to the frame
+  are complete, nothing arrives late): every frame is processed in its own iteration, a paused one too;
 - it publishes over Zenoh only when robot control is switched on, exactly like the Capture plugin.
 """
 
@@ -28,9 +32,12 @@ import numpy as np
 from pupil_plugin.capture_plugin import Gaze_Robot_Control
 from pupil_plugin.pupil_datums import OPENNESS_KEY, openness_from_datum
 
-__all__ = ["Gaze_Robot_Player", "RecordedDepthFrame"]
+__all__ = ["Gaze_Robot_Player", "RecordedDepthFrame", "SEEK_GAP_S", "PREROLL_S"]
 
 logger = logging.getLogger(__name__)
+
+SEEK_GAP_S = 1.0  #: a forward jump longer than this (recording time) is a seek, not skipped frames
+PREROLL_S = 0.5  #: openness and gaze fed before the first frame after a (re)start: blinks need the history
 
 
 class RecordedDepthFrame:
@@ -45,6 +52,7 @@ class Gaze_Robot_Player(Gaze_Robot_Control):
 
     app_name = "player"
     subscribes_openness = False
+    frame_hold_s = 0.0
 
     @classmethod
     def parse_pretty_class_name(cls) -> str:
@@ -56,6 +64,7 @@ class Gaze_Robot_Player(Gaze_Robot_Control):
         self._recording_notes: list[str] = []
         self._last_index: int | None = None
         self._last_t = -math.inf
+        self._gaze_fed_until = -math.inf  # end of the recording-time window whose gaze the pipeline has
         self._open_recording(g_pool)
         super().__init__(g_pool, **settings)
         self._problems += self._recording_notes
@@ -92,19 +101,41 @@ class Gaze_Robot_Player(Gaze_Robot_Control):
     def _recent_events(self, events) -> None:
         frame = events.get("frame")
         index = getattr(frame, "index", None)
+        if frame is not None and self._needs_rebuild:
+            self._last_index = None  # a settings change: start over at this frame, paused or not
         if frame is None or index == self._last_index:
             self._collect_only(events)  # paused: the same frame again
             return
         t = getattr(frame, "timestamp", math.nan)
-        if self._last_index is not None and index != self._last_index + 1:
-            self._needs_rebuild = True  # a seek: start over, as a replay from here would
-            self._last_t = -math.inf
+        if self._needs_rebuild or self._is_seek(index, t):
+            # Rebuilt before anything is fed: the pre-roll must reach the pipeline that processes this frame.
+            self._rebuild()
+            self._last_t = self._gaze_fed_until = -math.inf
         depth = self._recorded_depth(t, index)
         if depth is not None:
             events["depth_frame"] = depth
+        self._feed_skipped_gaze(t, index)
         self._feed_openness(t)
         self._last_index, self._last_t = index, t
         super()._recent_events(events)
+
+    def _is_seek(self, index, t) -> bool:
+        if self._last_index is None:
+            return False
+        if index < self._last_index or t < self._last_t:
+            return True
+        return t - self._last_t > SEEK_GAP_S
+
+    def _feed_skipped_gaze(self, t, index) -> None:
+        """Gaze recorded between what was fed and this frame's window (Player's ``events["gaze"]`` holds only the
+        frame's own window): the skipped frames' windows, or the pre-roll after a (re)start."""
+        window = _enclosing_window(getattr(self.g_pool, "timestamps", None), index)
+        if window is not None:
+            start = self._gaze_fed_until if math.isfinite(self._gaze_fed_until) else t - PREROLL_S
+            gaze_positions = getattr(self.g_pool, "gaze_positions", None)
+            if gaze_positions is not None and window[0] > start:
+                self._read_gaze(gaze_positions.by_ts_window((start, window[0])))
+            self._gaze_fed_until = window[1]
 
     def _collect_only(self, events) -> None:
         reduced = {k: v for k, v in events.items() if k not in ("frame", "gaze", "pupil")}
@@ -145,3 +176,17 @@ class Gaze_Robot_Player(Gaze_Robot_Control):
         for reader in (self._depth, self._openness):
             if reader is not None:
                 reader.close()
+
+
+def _enclosing_window(timestamps, index) -> tuple[float, float] | None:
+    """Player's window of frame ``index`` (``player_methods.enclosing_window``: half-way to each neighbour), or
+    None when the world timestamps do not cover it."""
+    try:
+        if timestamps is None or not 0 <= index < len(timestamps):
+            return None
+        now = float(timestamps[index])
+        before = float(timestamps[index - 1]) if index > 0 else -math.inf
+        after = float(timestamps[index + 1]) if index < len(timestamps) - 1 else math.inf
+    except (TypeError, ValueError, IndexError):
+        return None
+    return (now + before) / 2.0, (after + now) / 2.0

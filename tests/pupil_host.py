@@ -1080,6 +1080,48 @@ class SerializedDict:
     __iter__ = None  # numpy and ``in`` must not treat it as a container
 
 
+class Bisector:
+    """Player's ``player_methods.Bisector`` (``g_pool.gaze_positions``): data sorted by timestamp;
+    ``by_ts_window((start, stop))`` is the data with ``start <= t < stop`` (``np.searchsorted``, left)."""
+
+    def __init__(self, data=(), data_ts=()):
+        if len(data) != len(data_ts):
+            raise ValueError("Each element in `data` requires a corresponding timestamp in `data_ts`")
+        order = np.argsort(np.asarray(data_ts, dtype=float), kind="stable")
+        self.data_ts = np.asarray(data_ts, dtype=float)[order]
+        self.data = np.empty(len(data), dtype=object)
+        self.data[:] = [data[i] for i in order]
+
+    def by_ts_window(self, ts_window):
+        start, stop = np.searchsorted(self.data_ts, ts_window)
+        return self.data[start:stop]
+
+    @property
+    def timestamps(self):
+        return self.data_ts
+
+    def __getitem__(self, key):
+        return self.data[key]
+
+    def __len__(self):
+        return len(self.data)
+
+    def __iter__(self):
+        return iter(self.data)
+
+    def __bool__(self):
+        return bool(len(self.data))
+
+
+def enclosing_window(timestamps, idx) -> tuple[float, float]:
+    """``player_methods.enclosing_window``: frame ``idx``'s window, half-way to each neighbour; Player's gaze
+    producer puts ``g_pool.gaze_positions.by_ts_window`` of it into ``events["gaze"]`` (only that frame's)."""
+    before = timestamps[idx - 1] if idx > 0 else -np.inf
+    now = timestamps[idx]
+    after = timestamps[idx + 1] if idx < len(timestamps) - 1 else np.inf
+    return (now + before) / 2.0, (after + now) / 2.0
+
+
 def player_window(datums_) -> np.ndarray:
     """What Player's producers put into ``events["gaze"]``: a numpy object array of Serialized_Dicts."""
     out = np.empty(len(datums_), dtype=object)
@@ -1152,7 +1194,7 @@ def is_msgpack_native(value) -> bool:
 
 __all__ = ["install", "Backbone", "CaptureHost", "EyeHost", "Frame", "eye_frame", "wait_until", "DRAWN",
            "is_msgpack_native", "PUPIL_VERSION", "SimulatedSession", "link_hosts", "SerializedDict",
-           "player_window"]
+           "player_window", "Bisector", "enclosing_window"]
 
 
 # ======================================================================================= simulated session ==

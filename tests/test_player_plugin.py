@@ -8,14 +8,15 @@ import numpy as np
 import pytest
 
 import pupil_host
-from pupil_host import CaptureHost, EyeHost, SimulatedSession, link_hosts, player_window
+from pupil_host import Bisector, CaptureHost, EyeHost, SimulatedSession, enclosing_window, link_hosts, player_window
 
 pupil_host.install()
 
 from pupil_plugin import pupil_datums as datums  # noqa: E402
 from pupil_plugin.capture_plugin import Gaze_Robot_Control  # noqa: E402
 from pupil_plugin.eye_plugin import Gaze_Robot_Eye_Openness  # noqa: E402
-from pupil_plugin.player_plugin import Gaze_Robot_Player  # noqa: E402
+from pupil_plugin import pipeline_runner  # noqa: E402
+from pupil_plugin.player_plugin import PREROLL_S, SEEK_GAP_S, Gaze_Robot_Player  # noqa: E402
 from pupil_plugin.recording import DepthWriter, RecordingInfo, write_info  # noqa: E402
 from shared.messages import GoalPose  # noqa: E402
 
@@ -24,6 +25,7 @@ from shared.messages import GoalPose  # noqa: E402
 def recording(tmp_path_factory):
     """What Capture records with our plugins on: our streams, Pupil's gaze, depth from the source, the info file."""
     session = SimulatedSession(seed=1)
+    session.world_t = session.world_t + 0.004  # the world and eye cameras are not in step, as in reality
     root = tmp_path_factory.mktemp("capture")
     world = CaptureHost(root)
     eye = EyeHost(root, 0, backbone=world.backbone, get_timestamp=world.g_pool.get_timestamp)
@@ -46,17 +48,14 @@ def recording(tmp_path_factory):
     return session, rec, sent
 
 
-def play(host, session, frames, *, gaze_windows=True):
+def play(host, session, frames):
+    """Player's loop over these frame indices: ``events["gaze"]`` is the frame's own window of the recorded gaze
+    (the gaze producer's ``by_ts_window(enclosing_window(...))``), again while paused."""
     sent: dict[str, list] = {}
-    g = 0
     for i in frames:
         frame, _depth = session.world_frame(i)
-        window = []
-        if gaze_windows:
-            while g < len(session.gaze) and session.gaze[g]["timestamp"] <= session.world_t[i]:
-                window.append(session.gaze[g])
-                g += 1
-        out = host.step(frame=frame, gaze=player_window(window), pupil=player_window([]))
+        window = host.g_pool.gaze_positions.by_ts_window(enclosing_window(host.g_pool.timestamps, i))
+        out = host.step(frame=frame, gaze=window, pupil=player_window([]))
         for key, data in out.items():
             if isinstance(data, list):
                 sent.setdefault(key, []).extend(data)
@@ -70,6 +69,8 @@ def player(recording, tmp_path):
     shutil.copytree(rec, copy)  # Player writes into recordings: work on a copy
     host = CaptureHost(tmp_path, app="player", rec_dir=copy)
     host.set_capture(intrinsics=session.pupil_intrinsics(), frame_size=session.intrinsics.size)
+    host.g_pool.timestamps = session.world_t
+    host.g_pool.gaze_positions = Bisector(player_window(session.gaze), [g["timestamp"] for g in session.gaze])
     yield host, session, copy
     host.close()
 
@@ -93,7 +94,7 @@ def test_paused_frames_are_not_fed_twice_and_seeks_restart(player):
     host, session, _ = player
     plugin = host.add(Gaze_Robot_Player)
     first = play(host, session, [0, 1, 2, 3])
-    again = play(host, session, [3, 3, 3], gaze_windows=False)  # paused
+    again = play(host, session, [3, 3, 3])  # paused
     assert len(again.get(datums.HEADSET_POSE_KEY, [])) == 0
     runner = plugin._runner
     play(host, session, [1, 2])  # seek back
@@ -131,3 +132,75 @@ def test_player_gaze_arrays_of_serialized_dicts_are_read(player):
     play(host, session, range(6))
     assert plugin._status.gaze_samples > 0 and plugin._status.invalid_inputs == 0
     assert np.isfinite(plugin._status.t_pupil_s)
+
+
+@pytest.mark.parametrize("speed", [2, 4])
+def test_faster_playback_skips_frames_without_restarting_and_gives_the_capture_goal(player, recording, speed):
+    host, session, _ = player
+    _, _, captured = recording
+    plugin = host.add(Gaze_Robot_Player)
+    runner = plugin._runner
+    sent = play(host, session, range(0, len(session.world_t), speed))  # Player at 2x / 4x hands every n-th frame
+    assert plugin._runner is runner  # skipped frames are a gap, not a seek
+    live = datums.message_from_datum(captured[datums.GOAL_KEY][0], GoalPose)
+    goals = [datums.message_from_datum(d, GoalPose) for d in sent.get(datums.GOAL_KEY, [])]
+    assert len(goals) == 1, plugin.status_lines()
+    assert goals[0].target_id == live.target_id and goals[0].position_m == live.position_m
+    # the skipped frames' gaze was read from g_pool.gaze_positions: every recorded sample up to the last frame
+    # (the pipeline's watermark) was processed once
+    last = range(0, len(session.world_t), speed)[-1]
+    assert plugin._status.gaze_samples == sum(g["timestamp"] <= session.world_t[last] for g in session.gaze)
+
+
+def test_only_a_jump_back_or_beyond_the_seek_gap_restarts(player):
+    host, session, _ = player
+    plugin = host.add(Gaze_Robot_Player)
+    play(host, session, [0, 1, 5])
+    runner = plugin._runner
+    jump = int(np.ceil(SEEK_GAP_S * 30)) + 2
+    play(host, session, [5 + jump])
+    assert plugin._runner is not runner
+    runner = plugin._runner
+    play(host, session, [5 + jump + 20])  # 0.67 s forwards: frames skipped, state kept
+    assert plugin._runner is runner
+
+
+def test_a_seek_feeds_the_openness_and_gaze_preroll_to_the_pipeline_that_runs_on(player, monkeypatch):
+    host, session, _ = player
+    fed: dict[int, list[float]] = {}
+    original = pipeline_runner.PipelineRunner.add_eye_openness
+
+    def spy(self, sample):
+        fed.setdefault(id(self), []).append(sample.t_pupil_s)
+        return original(self, sample)
+
+    monkeypatch.setattr(pipeline_runner.PipelineRunner, "add_eye_openness", spy)
+    plugin = host.add(Gaze_Robot_Player)
+    play(host, session, list(range(10)) + [90])  # play, then seek to frame 90
+    t = session.world_t[90]
+    preroll = [x for x in fed.get(id(plugin._runner), []) if t - PREROLL_S < x <= t]
+    assert len(preroll) >= 0.9 * PREROLL_S * 120  # eye0 at 120 Hz
+    # gaze from PREROLL_S before the frame up to it (the watermark) was processed by the new pipeline
+    assert plugin._status.gaze_samples == sum(t - PREROLL_S <= g["timestamp"] <= t for g in session.gaze)
+
+
+def test_each_frame_is_processed_in_its_own_iteration_the_paused_first_one_too(player):
+    host, session, _ = player
+    plugin = host.add(Gaze_Robot_Player)
+    play(host, session, [0, 0, 0])  # Player opens paused on the first frame
+    assert plugin._status.frames == 1 and plugin._status.t_pupil_s == session.world_t[0]
+    for i in range(1, 6):
+        play(host, session, [i])
+        assert plugin._status.frames == i + 1 and plugin._status.t_pupil_s == session.world_t[i]
+    assert plugin._runner.held_frames == 0
+
+
+def test_a_settings_change_while_paused_reprocesses_the_frame_with_the_preroll(player):
+    host, session, _ = player
+    plugin = host.add(Gaze_Robot_Player)
+    play(host, session, [40, 41])
+    runner = plugin._runner
+    assert plugin.set_setting("offset_m", 0.1)
+    play(host, session, [41])  # still paused on frame 41
+    assert plugin._runner is not runner and plugin._status.frames == 1
+    assert plugin._status.t_pupil_s == session.world_t[41]

@@ -9,6 +9,8 @@ Player's inputs:
   from ``g_pool.gaze_positions`` so the fixation and blink state carries on. Only a seek — a jump backwards or
   more than ``SEEK_GAP_S`` of recording time forwards — restarts the pipeline (the replay's pipeline would not
   see time run backwards either), fed ``PREROLL_S`` of openness and gaze before the new frame;
+- it runs at ``order`` 0.3, before Player's plugins that draw into the world image (the eye video overlay and
+  the offline fixation detector at 0.5, ``vis_*`` at 0.8-0.9), so it sees the recorded image;
 - depth is read from the recording's ``depth.pldata`` (``DepthReader.nearest`` the frame's time, within half a
   frame interval) and also put into ``events["depth_frame"]`` for other plugins;
 - ``events["gaze"]`` is Player's numpy array of ``Serialized_Dict`` for the frame's window (not a list of dicts),
@@ -53,6 +55,9 @@ class Gaze_Robot_Player(Gaze_Robot_Control):
     app_name = "player"
     subscribes_openness = False
     frame_hold_s = 0.0
+    # After the sources and producers (File_Source 0.0, pupil 0.01, gaze 0.02) and before the plugins that draw
+    # into frame.img (eye and video overlays, offline fixations: 0.5; vis_*: 0.8-0.9), which would hide markers.
+    order = 0.3
 
     @classmethod
     def parse_pretty_class_name(cls) -> str:

@@ -204,3 +204,36 @@ def test_a_settings_change_while_paused_reprocesses_the_frame_with_the_preroll(p
     play(host, session, [41])  # still paused on frame 41
     assert plugin._runner is not runner and plugin._status.frames == 1
     assert plugin._status.t_pupil_s == session.world_t[41]
+
+
+class Gaze_Producer_Stand_In(pupil_host.Plugin):
+    """Player's gaze producer (order 0.02): the frame's window of g_pool.gaze_positions into events["gaze"]."""
+
+    order = 0.02
+
+    def recent_events(self, events):
+        if "frame" in events:
+            window = enclosing_window(self.g_pool.timestamps, events["frame"].index)
+            events["gaze"] = self.g_pool.gaze_positions.by_ts_window(window)
+
+
+class Eye_Overlay_Stand_In(pupil_host.Plugin):
+    """Player's Eye_Overlay (order 0.5 by default): draws the eye videos into frame.img — here over all of it."""
+
+    def recent_events(self, events):
+        if "frame" in events:
+            events["frame"].img[:] = 0
+
+
+def test_the_player_plugin_reads_the_world_image_before_overlays_draw_into_it(player):
+    host, session, _ = player
+    host.add(Eye_Overlay_Stand_In)
+    host.add(Gaze_Producer_Stand_In)
+    plugin = host.add(Gaze_Robot_Player)
+    for i in range(3):
+        frame, _ = session.world_frame(i)
+        frame.img = frame.bgr = session.bgr.copy()  # the overlay paints in place
+        host.step(frame=frame, pupil=player_window([]))
+        assert not frame.img.any()  # the overlay did run, after us
+    assert plugin._status.frames == 3 and plugin._status.markers_seen >= 10, plugin.status_lines()
+    assert plugin._status.gaze_samples > 0  # ... and after the gaze producer

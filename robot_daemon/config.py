@@ -307,15 +307,14 @@ def _kinova(data: Mapping, where: str, base_dir: str) -> KinovaSettings:
     return KinovaSettings(**values)
 
 
-def _check_kinova_speeds(safety: EnvelopeConfig, backend: str) -> None:
-    """The Kinova firmware refuses slower points, and moving faster than the limit is not an option."""
-    for key, value, minimum, unit in (
-            ("max_speed_m_s", safety.max_speed_m_s, firmware.TRANSLATION_SPEED_RANGE_M_S[0], "m/s"),
-            ("max_angular_speed_rad_s", safety.max_angular_speed_rad_s, firmware.ORIENTATION_SPEED_RANGE_RAD_S[0],
-             "rad/s")):
-        if value < minimum:
-            raise ConfigError(f"[safety] {key} = {value:g} is below the Kinova firmware's minimum of {minimum:g} "
-                              f"{unit} (backend {backend!r}): the arm cannot move that slowly; set at least {minimum:g}")
+def _check_firmware_speeds(safety: EnvelopeConfig, backend: str) -> None:
+    """The Jaco² firmware refuses slower points, and moving faster than the limit is not an option; the
+    simulated Jaco² keeps to the same firmware."""
+    too_slow = firmware.slower_than_firmware(safety.max_speed_m_s, safety.max_angular_speed_rad_s)
+    if too_slow:
+        raise ConfigError(f"[safety] {too_slow} (backend {backend!r}); set at least "
+                          f"{firmware.TRANSLATION_SPEED_RANGE_M_S[0]:g} m/s and "
+                          f"{firmware.ORIENTATION_SPEED_RANGE_RAD_S[0]:g} rad/s")
 
 
 def _tracker(data: Mapping, where: str) -> TrackerSettings:
@@ -355,8 +354,7 @@ def config_from_dict(data: Mapping, *, source: str = "<dict>", base_dir: str = "
                               "USBCommandLayerUbuntu.so or EthCommandLayerUbuntu.so; it is never shipped)")
         if robot.backend == "kinova-ethernet" and config.kinova.ethernet is None:
             raise ConfigError("[kinova.ethernet] is required for backend 'kinova-ethernet' (at least local_ip)")
-        if robot.backend.startswith("kinova"):
-            _check_kinova_speeds(config.safety, robot.backend)
+        _check_firmware_speeds(config.safety, robot.backend)
         return config
     except ConfigError as e:
         raise ConfigError(f"{source}: {e}") from None

@@ -184,6 +184,9 @@ class SimArm:
         position = _check_finite_vector(position_m, 3, "position_m")
         R_goal = matrix_from_quat(check_unit_quat(orientation_wxyz, name="orientation_wxyz"))
         goal = traj.CartesianGoal.of(position, R_goal, limits)
+        too_slow = firmware.slower_than_firmware(limits.max_speed_m_s, limits.max_angular_speed_rad_s)
+        if too_slow:  # as KinovaArm: the firmware cannot, and going faster than asked is not an option
+            raise ArmOperationError(f"{too_slow}, so the goal is refused")
         if self._ignores_commands():
             return
         if self._mode in ("home", "brake_joints"):

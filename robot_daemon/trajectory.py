@@ -51,7 +51,8 @@ _NEGLIGIBLE = 1e-12
 
 def firmware_limits(limits: MotionLimits) -> MotionLimits:
     """``limits`` as the firmware applies them: speeds clamped into the ranges it accepts (0.04–0.2 m/s,
-    0.16–1.07 rad/s, as ``KinovaArm`` sends them), accelerations capped at its own.
+    0.16–1.07 rad/s), accelerations capped at its own. ``SimArm.move_to``, like ``KinovaArm``, refuses speeds below
+    the minimum before they get here: raising a limit would move the arm faster than asked.
 
     Raises ``ValueError`` naming the field for anything but a positive finite number.
     """

@@ -166,8 +166,8 @@ def test_kinova_refuses_speed_limits_below_the_firmware_minimum(base, safety, wo
         config_from_text(base + f"[safety]\n{safety}\n", source="daemon.toml")
     for word in ["daemon.toml", *words]:
         assert word in str(info.value), str(info.value)
-    config = config_from_text(f"[safety]\n{safety}\n")  # the simulator can go that slowly
-    assert config.robot.backend == "sim"
+    with pytest.raises(ConfigError, match="firmware"):  # nor can the simulated Jaco²
+        config_from_text(f"[safety]\n{safety}\n")
 
 
 def test_kinova_accepts_speed_limits_at_the_firmware_minimum():

@@ -270,9 +270,9 @@ def test_speeds_above_the_firmware_maximum_are_lowered(rig, limits, expected):
 
 
 @pytest.mark.parametrize("limits, words", [
-    (MotionLimits(max_speed_m_s=0.02, max_angular_speed_rad_s=0.6), ["max_speed_m_s 0.02 m/s", "minimum 0.04"]),
+    (MotionLimits(max_speed_m_s=0.02, max_angular_speed_rad_s=0.6), ["max_speed_m_s = 0.02 m/s", "minimum of 0.04"]),
     (MotionLimits(max_speed_m_s=0.1, max_angular_speed_rad_s=0.1),
-     ["max_angular_speed_rad_s 0.1 rad/s", "minimum 0.16"]),
+     ["max_angular_speed_rad_s = 0.1 rad/s", "minimum of 0.16"]),
 ])
 def test_speeds_below_the_firmware_minimum_are_refused_never_raised(rig, limits, words):
     rig.arm.move_to((0.3, 0.0, 0.4), (1.0, 0.0, 0.0, 0.0), LIMITS)

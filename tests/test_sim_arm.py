@@ -341,6 +341,16 @@ def test_speed_limits_beyond_the_firmware_range_are_clamped_into_it():
     assert speeds.max() == pytest.approx(0.2, rel=0.02)
 
 
+@pytest.mark.parametrize("limits", [MotionLimits(max_speed_m_s=0.02), MotionLimits(max_angular_speed_rad_s=0.1)])
+def test_speed_limits_below_the_firmware_minimum_are_refused_as_by_the_real_arm(limits):
+    arm = connected_arm()
+    with pytest.raises(ArmOperationError, match="firmware's minimum"):
+        arm.move_to(HOME_P + np.array([0.0, -0.1, 0.0]), HOME_Q, limits)
+    snapshot = run(arm, 0.0, 0.5)[-1]
+    assert snapshot.status == MotionStatus.IDLE
+    np.testing.assert_allclose(snapshot.joint_angles_rad, MODEL.home_q_rad)
+
+
 def test_time_must_be_finite_and_not_go_backwards():
     arm = connected_arm()
     arm.poll(1.0)

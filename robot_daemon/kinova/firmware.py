@@ -1,4 +1,4 @@
-"""Facts about the Jaco² firmware that both the arm client and the worker rely on (pure constants)."""
+"""Facts about the Jaco² firmware that the arm client, the worker and the simulator rely on (pure)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,18 @@ import math
 #: Cartesian speed limits the firmware accepts per point (``SendAdvanceTrajectory``); outside → refused.
 TRANSLATION_SPEED_RANGE_M_S = (0.04, 0.2)
 ORIENTATION_SPEED_RANGE_RAD_S = (0.16, 1.07)
+
+
+def slower_than_firmware(max_speed_m_s: float, max_angular_speed_rad_s: float) -> str:
+    """Why the firmware cannot keep to these speed limits ("" if it can): it refuses slower points, and
+    raising a limit to its minimum would move the arm faster than asked."""
+    for name, value, minimum, unit in (("max_speed_m_s", max_speed_m_s, TRANSLATION_SPEED_RANGE_M_S[0], "m/s"),
+                                       ("max_angular_speed_rad_s", max_angular_speed_rad_s,
+                                        ORIENTATION_SPEED_RANGE_RAD_S[0], "rad/s")):
+        if value < minimum:
+            return (f"{name} = {value:g} {unit} is below the Jaco² firmware's minimum of {minimum:g} {unit}: the arm "
+                    "cannot move that slowly")
+    return ""
 
 #: Finger positions: 0 fully open … ≈ 6800 fully closed (JACO² 3-finger hand; varies a little per unit).
 FINGER_RANGE = (0.0, 6800.0)

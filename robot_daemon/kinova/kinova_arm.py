@@ -84,13 +84,10 @@ def speeds_for_firmware(limits: MotionLimits) -> tuple[float, float]:
     speeds = (float(limits.max_speed_m_s), float(limits.max_angular_speed_rad_s))
     if not all(math.isfinite(s) and s > 0 for s in speeds):
         raise ValueError(f"speed limits must be positive and finite, got {speeds}")
-    (t_lo, t_hi), (o_lo, o_hi) = firmware.TRANSLATION_SPEED_RANGE_M_S, firmware.ORIENTATION_SPEED_RANGE_RAD_S
-    for name, value, minimum, unit in (("max_speed_m_s", speeds[0], t_lo, "m/s"),
-                                       ("max_angular_speed_rad_s", speeds[1], o_lo, "rad/s")):
-        if value < minimum:
-            raise ArmOperationError(f"{name} {value:g} {unit} is below the Kinova firmware's minimum {minimum:g} "
-                                    f"{unit}; the arm cannot move that slowly, so the goal is refused")
-    return min(speeds[0], t_hi), min(speeds[1], o_hi)
+    too_slow = firmware.slower_than_firmware(*speeds)
+    if too_slow:
+        raise ArmOperationError(f"{too_slow}, so the goal is refused")
+    return min(speeds[0], firmware.TRANSLATION_SPEED_RANGE_M_S[1]), min(speeds[1], firmware.ORIENTATION_SPEED_RANGE_RAD_S[1])
 
 
 def _check_vector(values, count: int, name: str) -> tuple[float, ...]:

@@ -219,7 +219,7 @@ class ReplayResult:
     @property
     def realtime_factor(self) -> float:
         """Recording seconds replayed per wall-clock second (5 = five times faster than real time)."""
-        return self.duration_s / self.wall_s if self.wall_s > 0 else math.inf
+        return max(self.duration_s, 0.0) / self.wall_s if self.wall_s > 0 else math.inf
 
     def goal_t_pupil_s(self, goal: GoalPose) -> float:
         return goal_t_pupil_s(goal, self.unix_minus_pupil_s)

@@ -68,7 +68,8 @@ def progress_bar(total_s: float, *, desc: str, quiet: bool):
     """A tqdm bar over recording seconds and its ``progress(done_s, total_s)`` callback."""
     from tqdm import tqdm
 
-    total = round(total_s, 1)
+    # Capture writes a negative duration_s when Pupil time was set back during the recording; Player opens it.
+    total = round(max(total_s, 0.0), 1)
     bar = tqdm(total=total, desc=desc, disable=quiet, file=sys.stderr, mininterval=0.5,
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} s replayed [{elapsed}<{remaining}]")
 

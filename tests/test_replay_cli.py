@@ -55,3 +55,13 @@ def test_publish_without_a_daemon_exits_1(recording, tmp_path, capsys):
                  "--quiet"])
     assert code == EXIT_PUBLISH_FAILED
     assert "no ready daemon for robot 'arm1'" in capsys.readouterr().err
+
+
+def test_a_negative_recorded_duration_gives_an_empty_progress_bar_not_a_crash():
+    # Capture writes a negative duration_s when Pupil time was set back during the recording; Player opens it.
+    from pupil_plugin.replay_cli import progress_bar
+
+    bar, progress = progress_bar(-4990.0, desc="replay", quiet=False)
+    with bar:
+        progress(3.0, -4990.0)
+        assert bar.total == 0.0 and bar.n == 0.0

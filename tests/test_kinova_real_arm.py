@@ -32,6 +32,9 @@ def arm():
     except ArmUnavailable as exc:
         arm.close()
         pytest.skip(f"no arm answers: {exc}")
+    deadline = time.monotonic() + 90.0  # an arm away from Home is homed after the first connect, in the background
+    while arm.poll(time.monotonic()).status is MotionStatus.HOMING and time.monotonic() < deadline:
+        time.sleep(0.1)
     yield arm
     arm.stop()
     arm.close()

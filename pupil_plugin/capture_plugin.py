@@ -29,6 +29,7 @@ import logging
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
+from decimal import Decimal
 
 import numpy as np
 import zmq_tools
@@ -63,6 +64,14 @@ _LINK_SETTINGS = {"enabled", "robot_id", "tracker_id", "zenoh_connect", "zenoh_c
 _PIPELINE_SETTINGS = {"mode", "workspace_path", "blink_profile_path", "intersection_shape", "radius_m",
                       "cone_half_angle_deg", "offset_m", "stability_window_s", "worker_thread", "tracker_id"}
 _DEFAULTS = PluginSettings()
+#: The menu's sliders: setting, label, lowest, highest, step.
+_SLIDERS = (("radius_m", "Radius [m]", 0.005, 0.2, 0.005),
+            ("cone_half_angle_deg", "Cone half angle [deg]", 0.1, 10.0, 0.1),
+            ("offset_m", "Goal offset [m]", 0.0, 0.5, 0.01),
+            ("stability_window_s", "Stability window [s]", 0.1, 5.0, 0.1),
+            ("eye_status_rate_hz", "Eye status rate [Hz] (0 = all)", 0.0, 200.0, 5.0))
+_FLOAT32_ROUNDING = 1e-6  # relative: float32's 6e-8, grown by pyglui's step arithmetic
+_SLIDER_GRIDS = {name: (low, high, step) for name, _label, low, high, step in _SLIDERS}
 _MODE_LABELS = {"closest_marker": "closest marker", "gaze_intersection": "gaze intersection"}
 # Corner i of a box has the sign bits (x, y, z) of i; an edge joins corners that differ in one bit.
 _BOX_EDGES = tuple((i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1)
@@ -528,13 +537,10 @@ class Gaze_Robot_Control(Plugin):
         params.append(ui.Selector("intersection_shape", None, selection=list(INTERSECTION_SHAPES),
                                   label="Gaze ray shape", getter=self._setting("intersection_shape"),
                                   setter=self._setter("intersection_shape")))
-        for name, label, low, high, step in (("radius_m", "Radius [m]", 0.005, 0.2, 0.005),
-                                             ("cone_half_angle_deg", "Cone half angle [deg]", 0.1, 10.0, 0.1),
-                                             ("offset_m", "Goal offset [m]", 0.0, 0.5, 0.01),
-                                             ("stability_window_s", "Stability window [s]", 0.1, 5.0, 0.1),
-                                             ("eye_status_rate_hz", "Eye status rate [Hz] (0 = all)", 0.0, 200.0,
-                                              5.0)):
-            params.append(ui.Slider(name, None, label=label, min=low, max=high, step=step,
+        for name, label, low, high, step in _SLIDERS:
+            # pyglui floors (max - min) / float32(step) to whole steps: 9.9 / float32(0.1) gives 98, so the cone
+            # would stop at 9.9. Half a step more keeps the floor at the intended count.
+            params.append(ui.Slider(name, None, label=label, min=low, max=high + step / 2, step=step,
                                     getter=self._setting(name), setter=self._setter(name)))
         for name, label in (("robot_id", "Robot id"), ("tracker_id", "Tracker id"),
                             ("zenoh_connect", "Daemon endpoint"), ("zenoh_config_path", "Zenoh config file")):
@@ -623,12 +629,27 @@ class Gaze_Robot_Control(Plugin):
 def _menu_value(name: str, value):
     """The value a pyglui element hands its setter, as the setting's type.
 
-    A Switch passes its C ``int`` on/off value (1/0), never a bool; ``PluginSettings`` stays strict for
-    saved sessions and hand-edited input, so the conversion belongs to the menu.
+    A Switch passes its C ``int`` on/off value (1/0), never a bool. A Slider keeps its limits and step as C
+    floats and snaps values onto its step grid from those: its lowest value is float32(0.005) = 0.004999999888
+    < 0.005, its highest 0.19999999552, a typed 1.5 becomes 1.5000000224. pyglui only ever hands a point of its
+    grid, so a value within float32 rounding of the slider's range is put back on the decimal grid
+    ``low + k * step`` inside it; anything else is left for ``PluginSettings`` to judge.
+    ``PluginSettings`` stays strict for saved sessions and hand-edited input, so these conversions belong to
+    the menu.
     """
     if isinstance(getattr(_DEFAULTS, name, None), bool) and isinstance(value, int):
         return bool(value)
+    if name in _SLIDER_GRIDS and isinstance(value, float) and math.isfinite(value):
+        low, high, step = _SLIDER_GRIDS[name]
+        tolerance = _FLOAT32_ROUNDING * max(abs(low), abs(high), step)
+        if low - tolerance <= value <= high + tolerance:
+            on_grid = round(low + round((value - low) / step) * step, max(_decimals(low), _decimals(step)))
+            return min(max(on_grid, low), high)
     return value
+
+
+def _decimals(x: float) -> int:
+    return max(0, -Decimal(str(x)).normalize().as_tuple().exponent)
 
 
 def _depth_of(depth_frame, t: float, shape) -> tuple[np.ndarray | None, str]:

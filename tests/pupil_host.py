@@ -113,13 +113,42 @@ class Switch(_Synced):
 
 
 class Slider(_Synced):
+    """pyglui's Slider: ``minimum``, ``maximum``, ``step`` are C floats (float32; the maximum rounded down to a
+    whole number of steps), and values are snapped in double precision from those float32 limits."""
+
     def __init__(self, attribute_name, attribute_context=None, label=None, min=0, max=100, step=1, setter=None,
                  getter=None):
         super().__init__(attribute_name, attribute_context, label=label, setter=setter, getter=getter)
-        self.minimum, self.maximum, self.step = min, max, step
+        self.step = float(np.float32(abs(step)))
+        self.minimum = float(np.float32(min))
+        top = ((max - min + 0.0000001) // self.step) * self.step + min if self.step else max
+        self.maximum = float(np.float32(top))
         if not isinstance(self.value, (float, int)):
             raise Exception(f"Slider values should be float or int type. {self.value!r} is of type "
                             f"{type(self.value)}")
+        self.data_type = type(self.value)
+
+    def _snap(self, value: float) -> float:
+        """pyglui's ``step()`` (helpers.pxi): round to the nearest step counted from the minimum."""
+        if self.step:
+            value -= self.minimum
+            rest = value % self.step
+            value = value - rest if rest < self.step / 2.0 else value + self.step - rest
+            value += self.minimum
+        return value
+
+    def set(self, value):
+        """What typing ``value`` into the slider's field does: ``data_type(step(clamp(value)))``."""
+        super().set(self.data_type(self._snap(_clamp(value, self.minimum, self.maximum))))
+
+    def drag_to(self, fraction: float):
+        """What dragging the handle to ``fraction`` (0 = left end, 1 = right end) of the track does."""
+        value = _clamp(self.minimum + (self.maximum - self.minimum) * fraction, self.minimum, self.maximum)
+        super().set(int(self._snap(value)) if isinstance(self.value, int) else self._snap(value))
+
+
+def _clamp(value, low, high):
+    return low if value < low else high if value > high else value
 
 
 class Text_Input(_Synced):

@@ -372,3 +372,19 @@ def test_menu_switches_turn_robot_control_on_and_the_worker_off(hosts):
     switches["enabled"].click()
     assert plugin.settings.enabled is False and plugin._link is None
     assert plugin.get_init_dict()["enabled"] is False  # saved as a bool, as msgpack and the strict reader want
+
+
+@pytest.mark.parametrize("name, fraction, expected", [
+    ("radius_m", 0.0, 0.005), ("radius_m", 1.0, 0.2), ("stability_window_s", 0.0, 0.1),
+    ("cone_half_angle_deg", 1.0, 10.0), ("offset_m", 0.02, 0.01), ("stability_window_s", 1.0, 5.0),
+    ("eye_status_rate_hz", 1.0, 200.0),
+])
+def test_every_slider_position_is_accepted_as_the_value_it_shows(hosts, name, fraction, expected):
+    world, _eye = hosts
+    plugin = world.add(Gaze_Robot_Control, dict(INLINE))
+    slider = next(e for e in plugin.menu.walk() if isinstance(e, pupil_host.Slider) and e.attribute_name == name)
+    slider.drag_to(fraction)  # pyglui hands float32-limited values: float32(0.005) = 0.004999999888
+    assert getattr(plugin.settings, name) == expected, plugin.status_lines()
+    assert plugin.status_lines()["settings"] == "Settings OK"
+    slider.set(expected)  # typed into the field: pyglui snaps it from the float32 minimum too
+    assert getattr(plugin.settings, name) == expected, plugin.status_lines()

@@ -36,7 +36,7 @@ from dataclasses import dataclass, replace
 from pupil_plugin.replay_config import PublishSettings
 from pupil_plugin.zenoh_link import ZenohLink
 from shared.keys import TrackerKeys
-from shared.messages import ArmMode, ArmState, GoalPose, GoalRefusal
+from shared.messages import ArmMode, ArmState, GoalPose, GoalRefusal, next_sequence
 
 __all__ = ["PublishError", "GoalDelivery", "GoalPublisher"]
 
@@ -201,7 +201,7 @@ class GoalPublisher:
 
     def _send(self, goal: GoalPose, delivery: GoalDelivery, now: float) -> None:
         t_unix_ns = time.time_ns()
-        self._last_sent_sequence = max(self._last_sent_sequence + 1, t_unix_ns // 1_000_000)
+        self._last_sent_sequence = next_sequence(self._last_sent_sequence, t_unix_ns)
         stamped = replace(goal, sequence=self._last_sent_sequence, t_unix_ns=t_unix_ns)
         self._link.send_goal(stamped)
         with self._changed:

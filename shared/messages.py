@@ -30,6 +30,7 @@ __all__ = [
     "MESSAGE_TYPES",
     "WORLD_FRAME",
     "field_names",
+    "next_sequence",
 ]
 
 WORLD_FRAME = "world"
@@ -341,3 +342,11 @@ MESSAGE_TYPES: dict[str, type] = {
 
 def field_names(message_type: type) -> tuple[str, ...]:
     return tuple(f.name for f in fields(message_type))
+
+
+def next_sequence(last_sequence: int, t_unix_ns: int) -> int:
+    """The sequence number of a tracker's next goal or command sent at ``t_unix_ns``: the Unix time in
+    milliseconds, and always above the last one. The daemon refuses a number it has seen from a tracker, and
+    remembers them for as long as it runs: numbers from the clock keep increasing across the tracker's own
+    restarts (and replays of old recordings)."""
+    return max(int(last_sequence) + 1, int(t_unix_ns) // 1_000_000)

@@ -21,6 +21,7 @@ from shared.messages import (
     HeadsetPose,
     MessageError,
     field_names,
+    next_sequence,
 )
 
 T_NS = 1_700_000_000_000_000_000
@@ -271,3 +272,10 @@ def test_defaults_are_valid_and_documented_values():
     assert GoalPose(**{k: v for k, v in VALID[GoalPose].items() if k not in ("ttl_ms", "tracker_id")}).ttl_ms == 500
     assert make(ArmCommand).ttl_ms == 1000
     assert make(ArmState).goal_sequence == -1
+
+
+def test_next_sequence_is_the_unix_millisecond_and_always_above_the_last():
+    t_ns = 1_765_000_000_123_456_789
+    assert next_sequence(-1, t_ns) == 1_765_000_000_123
+    assert next_sequence(1_765_000_000_123, t_ns) == 1_765_000_000_124  # the same millisecond: one more
+    assert next_sequence(1_765_000_009_000, t_ns) == 1_765_000_009_001  # a clock set back: still increasing

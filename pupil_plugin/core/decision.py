@@ -15,7 +15,7 @@ from pupil_plugin.core.goal_orientation import goal_from_surface
 from pupil_plugin.core.marker_targets import TargetBox, select_target
 from pupil_plugin.core.stability_window import NotStable, StablePoint
 from shared.geometry import quat_from_matrix
-from shared.messages import GoalMethod, GoalPose
+from shared.messages import GoalMethod, GoalPose, next_sequence
 
 __all__ = ["DecisionParams", "Refusal", "GoalDecider"]
 
@@ -115,7 +115,7 @@ class GoalDecider:
             margin = 1.0 - np.max(np.abs(selection.target.to_box(stable.point_m)) / (selection.target.size_m / 2))
             quality = float(np.clip(margin, 0.0, 1.0)) * self._quality(stable.spread_m, 0.0)
 
-        sequence = max(self._last_sequence + 1, int(t_unix_ns) // 1_000_000)
+        sequence = next_sequence(self._last_sequence, t_unix_ns)
         goal = GoalPose(
             sequence=sequence,
             t_unix_ns=int(t_unix_ns),

@@ -540,8 +540,11 @@ class RealSense_Source(Base_Source):
     def ui_elements(self):
         self._info = ui.Info_Text(self.status)
         elements = [self._info]
-        elements.append(ui.Selector("frame_size", None, selection=[list(m) for m in COLOR_MODES],
-                                    labels=[f"{w}x{h}" for w, h in COLOR_MODES], label="Colour resolution",
+        # Another size the camera offers (960x540, 424x240, started by a Pupil Remote client or a session file) joins
+        # the list: pyglui's Selector raises for a value outside its selection, and Capture's world process with it.
+        modes = COLOR_MODES if self._frame_size in COLOR_MODES else (*COLOR_MODES, self._frame_size)
+        elements.append(ui.Selector("frame_size", None, selection=[list(m) for m in modes],
+                                    labels=[f"{w}x{h}" for w, h in modes], label="Colour resolution",
                                     getter=lambda: list(self._frame_size), setter=self._restart_with))
         elements.append(ui.Switch("record_depth", self, label="Record depth with Pupil's recordings"))
         return elements

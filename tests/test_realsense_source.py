@@ -22,6 +22,7 @@ pupil_host.install()
 
 from pupil_plugin.capture_plugin import Gaze_Robot_Control  # noqa: E402
 from pupil_plugin.realsense_source import (  # noqa: E402
+    COLOR_MODES,
     ColorFrame,
     DepthFrame,
     RealSense_Manager,
@@ -236,6 +237,15 @@ def test_settings_round_trip_and_manager(host):
     manager.activate("987")
     start = [n for n in host.notifications if n["subject"] == "start_plugin" and n["name"] == "RealSense_Source"]
     assert start and start[-1]["args"]["serial"] == "987"
+
+
+def test_a_colour_size_outside_the_menu_list_joins_it_instead_of_crashing_the_menu(host):
+    source = host.add(Simulated_RealSense_Source, {"frame_size": [960, 540]})
+    selector = next(e for e in source.ui_elements() if getattr(e, "label", "") == "Colour resolution")
+    assert [960, 540] in selector.selection and selector.value == [960, 540]
+    standard = host.add(Simulated_RealSense_Source, {"frame_size": [848, 480]})
+    selector = next(e for e in standard.ui_elements() if getattr(e, "label", "") == "Colour resolution")
+    assert selector.selection == [list(m) for m in COLOR_MODES]
 
 
 def test_timestamp_mapping_follows_the_device_clock_without_jitter():

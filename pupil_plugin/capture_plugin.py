@@ -59,6 +59,8 @@ logger = logging.getLogger(__name__)
 OPENNESS_PARAMS_SUBJECT = "gazerobot.openness_params"
 _MAX_IPC_MESSAGES = 2000  # per iteration: two eyes at 200 Hz leave a wide margin, and the loop stays bounded
 _MENU_PERIOD_S = 0.25
+_DUMMY_INTRINSICS_WARNING = ("the world camera has Pupil's dummy intrinsics (f = 1000 px): 3D gaze and goals will "
+                             "be wrong; use the RealSense source or calibrate the camera")
 _CLOCK_CHANGE_S = 0.05  # Pupil time moved against Unix time by more than this: T / time sync changed the timebase
 _LINK_SETTINGS = {"enabled", "robot_id", "tracker_id", "zenoh_connect", "zenoh_config_path"}
 _PIPELINE_SETTINGS = {"mode", "workspace_path", "blink_profile_path", "intersection_shape", "radius_m",
@@ -154,6 +156,7 @@ class Gaze_Robot_Control(Plugin):
         self._sequence = 0
         self._frame_t = -math.inf
         self._intrinsics_cache: tuple = (None, None, None)
+        self._camera_warning = ""
         self._menu_t = -math.inf
         self._status_texts: dict[str, object] = {}
         self._last_gaze_norm = None
@@ -386,15 +389,17 @@ class Gaze_Robot_Control(Plugin):
 
     def _intrinsics(self, size) -> CameraIntrinsics | str:
         model = getattr(getattr(self.g_pool, "capture", None), "intrinsics", None)
+        self._camera_warning = _DUMMY_INTRINSICS_WARNING if getattr(model, "cam_type", "") == "dummy" else ""
         cached_model, cached_size, cached = self._intrinsics_cache
         if cached_model is model and cached_size == size and cached is not None:
             return cached
         result = world_intrinsics(model, size)
         self._intrinsics_cache = (model, size, result)
-        if getattr(model, "cam_type", "") == "dummy":
-            self._problems = ["the world camera has Pupil's dummy intrinsics (f = 1000 px): 3D gaze and goals "
-                              "will be wrong; use the RealSense source or calibrate the camera"]
         return result
+
+    def _standing_warnings(self) -> list[str]:
+        """Warnings about the inputs that hold until the input changes (a menu edit does not clear them)."""
+        return [self._camera_warning] if self._camera_warning else []
 
     def _collect(self, out) -> None:
         if self._runner is None:
@@ -557,7 +562,7 @@ class Gaze_Robot_Control(Plugin):
         s = self._status
         lines = {}
         problems = [self._config_error] if self._config_error else []
-        problems += self._problems + ([self._link_error] if self._link_error else [])
+        problems += self._problems + self._standing_warnings() + ([self._link_error] if self._link_error else [])
         problems += [f"fault while {where}: {text}" for where, text in self._faults.items()]
         lines["settings"] = "Problems: " + "; ".join(problems) if problems else "Settings OK"
         if not self.settings.enabled:

@@ -72,7 +72,6 @@ class Gaze_Robot_Player(Gaze_Robot_Control):
         self._gaze_fed_until = -math.inf  # end of the recording-time window whose gaze the pipeline has
         self._open_recording(g_pool)
         super().__init__(g_pool, **settings)
-        self._problems += self._recording_notes
 
     def _open_recording(self, g_pool) -> None:
         from pupil_plugin.recording import DepthReader, PldataReader, read_info
@@ -99,6 +98,9 @@ class Gaze_Robot_Player(Gaze_Robot_Control):
 
     def _unix_minus_pupil_s(self) -> float:
         return self._offset_s
+
+    def _standing_warnings(self) -> list[str]:
+        return super()._standing_warnings() + self._recording_notes
 
     def _threaded(self) -> bool:
         return False

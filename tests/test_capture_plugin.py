@@ -388,3 +388,22 @@ def test_every_slider_position_is_accepted_as_the_value_it_shows(hosts, name, fr
     assert plugin.status_lines()["settings"] == "Settings OK"
     slider.set(expected)  # typed into the field: pyglui snaps it from the float32 minimum too
     assert getattr(plugin.settings, name) == expected, plugin.status_lines()
+
+
+def test_the_dummy_intrinsics_warning_stays_until_the_camera_changes(hosts, session):
+    world, _eye = hosts
+    world.g_pool.capture.intrinsics = pupil_host.Dummy_Camera("cam", session.intrinsics.size)
+    plugin = world.add(Gaze_Robot_Control, dict(INLINE))
+    frame, depth = session.world_frame(0)
+    world.step(frame=frame, depth_frame=depth)
+    assert "dummy intrinsics" in plugin.status_lines()["settings"]
+    assert plugin.set_setting("offset_m", 0.1)  # a menu change, then more frames (intrinsics cached)
+    assert not plugin.set_setting("offset_m", -1.0) and "offset_m" in plugin.status_lines()["settings"]
+    for i in range(1, 4):
+        frame, depth = session.world_frame(i)
+        world.step(frame=frame, depth_frame=depth)
+    assert "dummy intrinsics" in plugin.status_lines()["settings"]
+    world.g_pool.capture.intrinsics = session.pupil_intrinsics()  # calibrated camera: the warning goes
+    frame, depth = session.world_frame(4)
+    world.step(frame=frame, depth_frame=depth)
+    assert "dummy intrinsics" not in plugin.status_lines()["settings"]

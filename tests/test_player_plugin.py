@@ -112,6 +112,9 @@ def test_a_recording_without_depth_or_openness_still_runs_and_says_so(player):
     lines = plugin.status_lines()["settings"]
     assert "no depth.pldata" in lines and "blinks cannot be detected" in lines and "info.player.json" in lines
     assert plugin._status.frames >= 3 and "no depth" in plugin._status.gaze_reason + plugin.status_lines()["pipeline"]
+    assert plugin.set_setting("offset_m", 0.1)
+    play(host, session, range(5, 7))
+    assert plugin.status_lines()["settings"] == lines  # a menu change does not hide what the recording lacks
 
 
 def test_available_only_in_player(tmp_path, player):

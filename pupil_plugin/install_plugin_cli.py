@@ -125,6 +125,8 @@ def run(args) -> int:
         return 1
     loader.write_text(loader_source(version=_version_of(target)), encoding="utf-8")
     print(f"installed: {loader}\n           {target}")
-    print("Start Pupil " + args.app.capitalize() + ", open the Plugin Manager and switch on 'Gaze Robot Control'"
-          + (" (and 'Gaze Robot eye openness' in each eye window's detector list)." if args.app == "capture" else "."))
+    print("Start Pupil " + args.app.capitalize() + " (restart it if it is running), open the Plugin Manager and "
+          "switch on 'Gaze Robot Control'."
+          + (" Each eye window runs 'Gaze Robot eye openness' by itself (Pupil starts the detectors it finds in "
+             "the plugins folder)." if args.app == "capture" else ""))
     return 0

@@ -83,3 +83,17 @@ def test_a_failing_pip_writes_no_loader(tmp_path):
     code = main(["install-plugin", "--settings-dir", str(tmp_path), "--source", str(tmp_path / "nothing"),
                  "--no-deps", "--offline"])
     assert code == 1 and not (tmp_path / "plugins" / LOADER_FILE).exists()
+
+
+@pytest.mark.parametrize("app", ["capture", "player"])
+def test_the_closing_advice_matches_what_pupil_does(tmp_path, capsys, monkeypatch, app):
+    import pupil_plugin.install_plugin_cli as cli
+
+    monkeypatch.setattr(cli.subprocess, "run", lambda command: subprocess.CompletedProcess(command, 0))
+    assert main(["install-plugin", "--app", app, "--settings-dir", str(tmp_path), "--no-deps", "--offline"]) == 0
+    advice = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "switch on 'Gaze Robot Control'" in advice
+    # v3.6 eye processes start the detectors found in the plugins folder themselves (launchables/eye.py); there is
+    # no per-eye detector list to switch anything on in
+    assert "detector list" not in advice
+    assert ("Each eye window runs 'Gaze Robot eye openness' by itself" in advice) == (app == "capture")

@@ -601,8 +601,7 @@ class Gaze_Robot_Control(Plugin):
         if fresh or eye in self._eyes and not self._eyes[eye].startswith("openness"):
             return f"eye{eye} {self._eyes.get(eye, '')}"
         if now - self._pupil_seen_t.get(eye, -math.inf) < 2.0:
-            return (f"eye{eye}: pupil data but no openness (the eye process starts 'Gaze Robot eye openness' when "
-                    "it starts: restart the eye window if it was open before the install; is Pupil detection on?)")
+            return f"eye{eye}: pupil data but no openness (is the 'Gaze Robot eye openness' detector on?)"
         return f"eye{eye}: no data"
 
     def _refresh_menu(self) -> None:

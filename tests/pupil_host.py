@@ -14,8 +14,13 @@ behaviour (pupil-labs/pupil v3.6, pyglui 1.31), not copied. Where Pupil is stric
   refuses numpy values and missing timestamps, as Capture's Recorder would choke on them);
 - the eye loop (:meth:`EyeHost.step`) sends every ``detect()`` result with the same checks (``None`` or a dict
   without topic would kill the eye process);
-- pyglui's ``Slider`` refuses a non-number value, ``Selector`` a value outside its selection, ``Growing_Menu``
-  anything that is not a UI element; ``PupilDetectorPlugin.enabled``'s setter walks ``self.menu``.
+- pyglui's ``Switch`` hands its setter the C ints 1/0; ``Slider`` keeps float32 limits and step, snaps typed
+  and dragged values like pyglui and refuses a non-number value; ``Selector`` refuses a value outside its
+  selection, ``Growing_Menu`` anything that is not a UI element;
+- ``PupilDetectorPlugin.enabled``'s setter walks ``self.menu``; ``pupil_detector.set_properties`` without
+  ``detector_plugin_class_name`` is logged as malformed and ignored;
+- Player's ``Bisector`` and ``enclosing_window`` (``player_methods``) for ``g_pool.gaze_positions`` and the gaze
+  producer's per-frame window.
 
 The IPC backbone is real ZMQ on loopback: an XPUB socket at ``g_pool.ipc_sub_url`` (what plugins subscribe to
 with ``zmq_tools.Msg_Receiver``); eye hosts publish their results through it to the world host's plugins.
@@ -566,11 +571,17 @@ class PupilDetectorPlugin(Plugin):
             return
         if action == "set_enabled" and isinstance(notification.get("value"), bool):
             self.enabled = notification["value"]
-        elif action == "set_properties" and isinstance(notification.get("values"), dict):
-            try:
-                self.pupil_detector.update_properties(notification["values"])
-            except (ValueError, TypeError):
-                log.error("Invalid value: %s", notification["values"])
+        elif action == "set_properties":
+            # Unlike the other actions (a missing class name matches every detector), set_properties needs it.
+            if "detector_plugin_class_name" not in notification:
+                log.error("Malformed notification: missing 'detector_plugin_class_name' key")
+            elif not isinstance(notification.get("values"), dict):
+                log.error("Invalid value: %s", notification.get("values"))
+            else:
+                try:
+                    self.pupil_detector.update_properties(notification["values"])
+                except (ValueError, TypeError):
+                    log.error("Invalid value: %s", notification["values"])
         elif action == "broadcast_properties":
             self.notify_all({"subject": f"pupil_detector.properties.{self.g_pool.eye_id}.{type(self).__name__}",
                              "values": self.pupil_detector.get_properties()})

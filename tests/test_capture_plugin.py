@@ -407,3 +407,18 @@ def test_the_dummy_intrinsics_warning_stays_until_the_camera_changes(hosts, sess
     frame, depth = session.world_frame(4)
     world.step(frame=frame, depth_frame=depth)
     assert "dummy intrinsics" not in plugin.status_lines()["settings"]
+
+
+def test_set_properties_without_the_detector_class_name_is_ignored_as_in_pupil(hosts, caplog):
+    world, eye = hosts
+    _plugin, detector = start(world, eye)
+    shade = detector.params.shade_threshold
+    eye.g_pool.ipc_pub.notify({"subject": "pupil_detector.set_properties", "values": {"shade_threshold": 0.3}})
+    with caplog.at_level("ERROR", logger="pupil_host"):
+        eye.step()
+    assert detector.params.shade_threshold == shade
+    assert "Malformed notification" in caplog.text
+    eye.g_pool.ipc_pub.notify({"subject": "pupil_detector.set_properties", "values": {"shade_threshold": 0.3},
+                               "detector_plugin_class_name": type(detector).__name__})
+    eye.step()
+    assert detector.params.shade_threshold == 0.3

@@ -546,7 +546,9 @@ class RealSense_Source(Base_Source):
         elements.append(ui.Selector("frame_size", None, selection=[list(m) for m in modes],
                                     labels=[f"{w}x{h}" for w, h in modes], label="Colour resolution",
                                     getter=lambda: list(self._frame_size), setter=self._restart_with))
-        elements.append(ui.Switch("record_depth", self, label="Record depth with Pupil's recordings"))
+        # pyglui's Switch hands its setter the int 1 or 0: kept a bool, as the session file and get_init_dict want it.
+        elements.append(ui.Switch("record_depth", self, label="Record depth with Pupil's recordings",
+                                  setter=lambda on: setattr(self, "record_depth", bool(on))))
         return elements
 
     def _restart_with(self, size) -> None:

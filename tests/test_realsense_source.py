@@ -248,6 +248,15 @@ def test_a_colour_size_outside_the_menu_list_joins_it_instead_of_crashing_the_me
     assert selector.selection == [list(m) for m in COLOR_MODES]
 
 
+def test_the_record_depth_switch_keeps_a_bool(host):
+    source = host.add(Simulated_RealSense_Source, {"record_depth": True})
+    switch = next(e for e in source.ui_elements() if getattr(e, "label", "").startswith("Record depth"))
+    switch.click()
+    assert source.record_depth is False and source.get_init_dict()["record_depth"] is False
+    switch.click()
+    assert source.record_depth is True
+
+
 def test_timestamp_mapping_follows_the_device_clock_without_jitter():
     rng = np.random.default_rng(0)
     mapper = TimestampMapper(window=100)

@@ -49,7 +49,7 @@ from pupil_plugin.plugin_settings import (
     settings_from_init_dict,
     transport_from_settings,
 )
-from shared.messages import ArmCommand, CommandKind, GoalPose
+from shared.messages import ArmCommand, CommandKind, GoalPose, next_sequence
 
 __all__ = ["Gaze_Robot_Control", "OPENNESS_PARAMS_SUBJECT", "Overlay", "world_intrinsics"]
 
@@ -430,10 +430,6 @@ class Gaze_Robot_Control(Plugin):
             if output.detections is not None:
                 self._update_overlay(output)
 
-    def _next_command_sequence(self) -> int:
-        self._sequence = max(self._sequence + 1, time.time_ns() // 1_000_000)
-        return self._sequence
-
     def _not_sent_reason(self) -> str:
         if not self.settings.enabled:
             return "robot control is off (switch it on in the Gaze Robot Control menu)"
@@ -460,7 +456,9 @@ class Gaze_Robot_Control(Plugin):
 
     def command(self, kind: str) -> None:
         """A menu button: stop / home / gripper_open / gripper_close."""
-        command = ArmCommand(sequence=self._next_command_sequence(), t_unix_ns=time.time_ns(), kind=CommandKind(kind),
+        t_unix_ns = time.time_ns()
+        self._sequence = next_sequence(self._sequence, t_unix_ns)
+        command = ArmCommand(sequence=self._sequence, t_unix_ns=t_unix_ns, kind=CommandKind(kind),
                              tracker_id=self.settings.tracker_id)
         reason = self._not_sent_reason()
         if not reason:

@@ -18,8 +18,9 @@ workspace      its position is outside the workspace box
 reach          it is farther than ``reach_m`` (0.9 m, the Jaco²'s) from the shoulder, or too close
 keep_out       its position is inside a keep-out volume (table surface, robot base, …)
 path           the straight cartesian path from the arm's current position crosses a keep-out volume
-               (the firmware interpolates linearly, so that is the path the tool will take)
-arm            the arm's position is unknown (no state yet): nothing moves blind
+               (the firmware interpolates linearly, so that is the path the tool will take); the segment
+               is intersected exactly with every volume (no sampling: a 1 mm pane is as solid as a wall)
+arm            the arm's position is unknown (no state yet) or corrupt: nothing moves blind
 =============  ===================================================================================
 
 Message-level problems (schema, version, types, non-finite numbers, non-unit quaternions) never get this
@@ -53,7 +54,50 @@ __all__ = [
 #: Kinova's own limits (kinova-ros issue #84): the firmware refuses anything faster.
 HARD_MAX_SPEED_M_S = 0.2
 HARD_MAX_ANGULAR_SPEED_RAD_S = 1.07
-_PATH_STEP_M = 0.01
+#: Volumes are closed: a path that touches a face, an edge or a corner enters them. The path check grows every
+#: volume by this much so that rounding (~1e-16 m here) never turns such a touch into a miss.
+_TOUCH_M = 1e-9
+#: No reading of a 0.9 m arm is this far from its base: such a position is corrupt, not a place to start from
+#: (and squared in the path geometry it could overflow).
+_MAX_ARM_DISTANCE_M = 100.0
+
+
+def _segment(start_m, end_m) -> tuple[np.ndarray, np.ndarray]:
+    start = np.asarray(start_m, dtype=np.float64).reshape(3)
+    return start, np.asarray(end_m, dtype=np.float64).reshape(3) - start
+
+
+def _slab_span(start, direction, lo, hi) -> tuple[float, float] | None:
+    """The t in [0, 1] for which ``start + t·direction`` lies between ``lo`` and ``hi`` on every axis."""
+    t_in, t_out = 0.0, 1.0
+    for s, d, a, b in zip(start.tolist(), direction.tolist(), lo, hi):
+        if d == 0.0:
+            if not a <= s <= b:
+                return None
+            continue
+        t_a, t_b = (a - s) / d, (b - s) / d
+        t_in, t_out = max(t_in, min(t_a, t_b)), min(t_out, max(t_a, t_b))
+        if t_in > t_out:
+            return None
+    return t_in, t_out
+
+
+def _disc_span(offset_xy, direction_xy, radius) -> tuple[float, float] | None:
+    """The t (unbounded) for which ``|offset_xy + t·direction_xy| <= radius``.
+
+    From the closest approach and the half chord rather than the quadratic's roots: the textbook formula
+    cancels ``b² − ac`` and loses a nanometre on a long path past a thin cylinder.
+    """
+    a = float(direction_xy @ direction_xy)
+    if a == 0.0:  # vertical or zero-length: inside for all t or for none
+        return (-np.inf, np.inf) if float(offset_xy @ offset_xy) <= radius * radius else None
+    t_closest = -float(offset_xy @ direction_xy) / a
+    closest = offset_xy + t_closest * direction_xy
+    half_chord_sq = (radius * radius - float(closest @ closest)) / a
+    if half_chord_sq < 0.0:
+        return None
+    half_chord = np.sqrt(half_chord_sq)
+    return t_closest - half_chord, t_closest + half_chord
 
 
 @dataclass(frozen=True)
@@ -74,6 +118,25 @@ class KeepOutBox:
     def contains(self, points_m: np.ndarray) -> np.ndarray:
         points = np.atleast_2d(points_m)
         return np.all((points >= self.min_m) & (points <= self.max_m), axis=1)
+
+    def segment_span(self, start_m, end_m, *, grow_m: float = 0.0) -> tuple[float, float] | None:
+        """Where the segment ``start_m → end_m`` is inside the box (closed, grown by ``grow_m`` on every side).
+
+        Parameters
+        ----------
+        start_m, end_m : (3,) float
+            Segment ends, world frame, metres (equal ends: a point).
+
+        Returns
+        -------
+        (t_in, t_out) or None
+            ``0 <= t_in <= t_out <= 1``: the points ``start + t (end − start)`` with ``t_in <= t <= t_out`` are
+            inside, no others (a box is convex); None if none is. Slab method.
+        """
+        start, direction = _segment(start_m, end_m)
+        lo = [v - grow_m for v in self.min_m]
+        hi = [v + grow_m for v in self.max_m]
+        return _slab_span(start, direction, lo, hi)
 
 
 @dataclass(frozen=True)
@@ -97,6 +160,23 @@ class KeepOutCylinder:
         points = np.atleast_2d(points_m)
         radial = np.hypot(points[:, 0] - self.center_xy_m[0], points[:, 1] - self.center_xy_m[1])
         return (radial <= self.radius_m) & (points[:, 2] >= self.z_min_m) & (points[:, 2] <= self.z_max_m)
+
+    def segment_span(self, start_m, end_m, *, grow_m: float = 0.0) -> tuple[float, float] | None:
+        """Where the segment ``start_m → end_m`` is inside the cylinder (closed, grown by ``grow_m``).
+
+        The segment against the infinite cylinder in xy, clipped to ``z_min_m … z_max_m``: that covers the
+        side, the caps and the rims. Same parameters and result as :meth:`KeepOutBox.segment_span`.
+        """
+        start, direction = _segment(start_m, end_m)
+        z_span = _slab_span(start[2:], direction[2:], (self.z_min_m - grow_m,), (self.z_max_m + grow_m,))
+        if z_span is None:
+            return None
+        radial = _disc_span(start[:2] - np.asarray(self.center_xy_m, dtype=np.float64), direction[:2],
+                            self.radius_m + grow_m)
+        if radial is None:
+            return None
+        t_in, t_out = max(z_span[0], radial[0]), min(z_span[1], radial[1])
+        return (t_in, t_out) if t_in <= t_out else None
 
 
 def _default_keep_out():
@@ -203,6 +283,31 @@ def _inside_keep_out(points_m: np.ndarray, config: EnvelopeConfig) -> str:
     return ""
 
 
+def _path_crossing(start: np.ndarray, end: np.ndarray, config: EnvelopeConfig) -> str:
+    """The keep-out volume the straight path start → end enters, '' if none (the first one met along it).
+
+    An arm that starts inside a volume (e.g. resting low over the table) may leave it, and the volumes it
+    passes straight into from there (they touch or overlap it): it may not enter one after that.
+    """
+    left_at, spans = -1.0, []  # left_at: where the path leaves the volumes the arm starts in (-1: starts in none)
+    for volume in config.keep_out:
+        span = volume.segment_span(start, end, grow_m=_TOUCH_M)
+        if volume.contains(start)[0]:
+            left_at = max(left_at, span[1])
+            continue
+        if span is not None and span[0] == 0.0:
+            # The arm stands outside the volume but within _TOUCH_M of it: whether it goes in is for the volume
+            # itself to say (grown, it would count as entering even when the arm moves away).
+            span = volume.segment_span(start, end)
+        if span is not None:
+            spans.append((*span, volume.name))
+    for t_in, t_out, name in sorted(spans, key=lambda span: span[0]):
+        if t_in > left_at:
+            return name
+        left_at = max(left_at, t_out)
+    return ""
+
+
 def check_goal(goal: GoalPose, state: EnvelopeState, config: EnvelopeConfig, *, now_unix_ns: int,
                now_monotonic_s: float, arm_position_m=None) -> tuple[Verdict, EnvelopeState]:
     """Judge one decoded goal. Returns the verdict and the envelope's next state.
@@ -259,17 +364,11 @@ def check_goal(goal: GoalPose, state: EnvelopeState, config: EnvelopeConfig, *, 
     if arm_position_m is None:
         return _refuse("arm", f"goal {goal.sequence}: the arm's position is unknown"), state
     start = np.asarray(arm_position_m, dtype=np.float64).reshape(-1)
-    if start.shape != (3,) or not np.all(np.isfinite(start)):
+    if (start.shape != (3,) or not np.all(np.isfinite(start))
+            or np.max(np.abs(start - np.asarray(config.shoulder_m))) > _MAX_ARM_DISTANCE_M):
         return _refuse("arm", f"goal {goal.sequence}: the arm's position {start.tolist()} is not valid"), state
-    steps = max(2, int(np.ceil(np.linalg.norm(position - start) / _PATH_STEP_M)) + 1)
-    path = start + np.linspace(0.0, 1.0, steps)[:, None] * (position - start)
-    inside = np.zeros(steps, dtype=bool)
-    for volume in config.keep_out:
-        inside |= volume.contains(path)
-    # An arm that starts inside a volume (e.g. resting low over the table) may leave it; it may not re-enter.
-    outside = np.flatnonzero(~inside)
-    if outside.size and np.any(inside[outside[0]:]):
-        crossed = next(v.name for v in config.keep_out if np.any(v.contains(path[outside[0]:])))
+    crossed = _path_crossing(start, position, config)
+    if crossed:
         return _refuse("path", f"goal {goal.sequence}: the straight path from the arm crosses {crossed!r}"), state
     state = replace(state, last_goal_accepted_s=now_monotonic_s)
     return Verdict(True, "ok", f"goal {goal.sequence} accepted", config.limits), state

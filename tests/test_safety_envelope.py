@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.optimize import lsq_linear, minimize_scalar
 
 from robot_daemon.safety_envelope import (
     HARD_MAX_SPEED_M_S,
@@ -179,3 +182,224 @@ def test_nothing_decided_before_the_arm_became_ready_is_accepted():
     assert not verdict and verdict.check == "freshness"
     stop = ArmCommand(sequence=2, t_unix_ns=NOW_NS - 100_000_000, kind=CommandKind.STOP)
     assert check_command(stop, ready, CONFIG, now_unix_ns=NOW_NS, now_monotonic_s=1.0)[0]  # a stop always may
+
+
+# --- the path check is exact: no keep-out volume is thin enough to slip between two checked points -----------
+
+PATH_CONFIG = dict(min_goal_interval_s=0.0, workspace_min_m=(-10.0, -10.0, -10.0), workspace_max_m=(10.0, 10.0, 10.0),
+                   reach_m=10.0, min_reach_m=0.0)
+
+
+def judge_path(volumes, arm, target):
+    return judge(goal(tuple(float(v) for v in target)), config=EnvelopeConfig(keep_out=tuple(volumes), **PATH_CONFIG),
+                 arm=tuple(float(v) for v in arm))[0]
+
+
+def distance_to(volume, points_m):
+    """Euclidean distance from each point to the closed volume (0 inside), written independently of the module."""
+    p = np.atleast_2d(np.asarray(points_m, dtype=float))
+    if isinstance(volume, KeepOutBox):
+        excess = np.maximum(np.maximum(np.subtract(volume.min_m, p), np.subtract(p, volume.max_m)), 0.0)
+        return np.hypot(np.hypot(excess[:, 0], excess[:, 1]), excess[:, 2])  # no underflow of tiny excesses
+    radial = np.hypot(p[:, 0] - volume.center_xy_m[0], p[:, 1] - volume.center_xy_m[1])
+    beyond_z = np.maximum(np.maximum(volume.z_min_m - p[:, 2], p[:, 2] - volume.z_max_m), 0.0)
+    return np.hypot(np.maximum(radial - volume.radius_m, 0.0), beyond_z)
+
+
+def box_segment_distance(box, start, end):
+    """min |start + t (end - start) - q| over t in [0, 1], q in the box: a bounded least-squares problem."""
+    start, direction = np.asarray(start, float), np.subtract(end, start)
+    a = np.hstack([direction[:, None], -np.eye(3)])
+    fit = lsq_linear(a, -start, bounds=([0.0, *box.min_m], [1.0, *box.max_m]), method="bvls", tol=1e-15)
+    return float(np.linalg.norm(a @ fit.x + start))
+
+
+def samples_on(start, end, spacing_m=1e-4):
+    t = np.linspace(0.0, 1.0, max(2, int(np.ceil(np.linalg.norm(np.subtract(end, start)) / spacing_m)) + 1))
+    return t, np.asarray(start, float) + t[:, None] * np.subtract(end, start)
+
+
+@pytest.mark.parametrize("thickness_m", [5e-3, 1e-3, 1e-5])
+def test_a_thin_pane_is_never_crossed(thickness_m):
+    # The audit's case: a pane at x = 0.300 m; the arm at x = 0.25, every goal beyond the pane, some oblique.
+    pane = KeepOutBox("glass pane", (0.30, -0.6, 0.0), (0.30 + thickness_m, 0.6, 1.0))
+    for x_goal in np.arange(0.31, 0.60, 0.001):
+        for y_goal, z_goal in ((-0.3, 0.4), (0.2, 0.7)):
+            verdict = judge_path([pane], (0.25, -0.3, 0.4), (x_goal, y_goal, z_goal))
+            assert not verdict and verdict.check == "path", (x_goal, verdict.reason)
+            assert verdict.reason.endswith("the straight path from the arm crosses 'glass pane'")
+    assert judge_path([pane], (0.25, -0.3, 0.4), (0.2999, 0.5, 0.9))  # up to the pane, not into it
+
+
+def test_grazing_a_box_corner_or_edge_enters_it():
+    box = KeepOutBox("shelf", (0.3, -0.5, 0.3), (0.5, -0.3, 0.5))
+    corner, v = np.array([0.3, -0.3, 0.3]), np.array([1.0, 1.0, -1.0]) * 0.1  # meets the box at the corner only
+    for shift, crosses in (((0, 0, 0), True), ((1e-6, -1e-6, 1e-6), True), ((-1e-6, 1e-6, -1e-6), False)):
+        arm, target = corner + shift - v, corner + shift + v
+        gap_m = 0.0 if crosses else 1e-6 * (8 / 3) ** 0.5  # the shift's part normal to the path
+        assert box_segment_distance(box, arm, target) == pytest.approx(gap_m, abs=1e-12)
+        verdict = judge_path([box], arm, target)
+        assert bool(verdict) is not crosses, (shift, verdict.reason)
+    # Along the edge x = 0.3, y = -0.3, then 1 µm outside of it, then lying in the face z = 0.5.
+    assert not judge_path([box], (0.3, -0.3, 0.2), (0.3, -0.3, 0.6))
+    assert judge_path([box], (0.3 - 1e-6, -0.3, 0.2), (0.3 - 1e-6, -0.3, 0.6))
+    assert not judge_path([box], (0.2, -0.4, 0.5), (0.6, -0.4, 0.5))
+    assert judge_path([box], (0.2, -0.4, 0.5 + 1e-6), (0.6, -0.4, 0.5 + 1e-6))
+
+
+def test_grazing_a_cylinder_side_rim_or_cap_enters_it():
+    post = KeepOutCylinder("post", (0.4, -0.4), 0.1, 0.2, 0.5)
+    for y, crosses in ((-0.3, True), (-0.3 - 1e-6, True), (-0.3 + 1e-6, False)):  # tangent to the side at y = -0.3
+        assert bool(judge_path([post], (0.2, y, 0.35), (0.6, y, 0.35))) is not crosses, y
+    rim, v = np.array([0.5, -0.4, 0.5]), np.array([1.0, 0.0, -1.0]) * 0.1  # meets the top rim only
+    for shift, crosses in ((0.0, True), (-1e-6, True), (1e-6, False)):
+        offset = shift * np.array([1.0, 0.0, 1.0])
+        assert bool(judge_path([post], rim + offset - v, rim + offset + v)) is not crosses, shift
+    assert not judge_path([post], (0.2, -0.4, 0.5), (0.6, -0.4, 0.5))  # in the cap's plane, across it
+    assert judge_path([post], (0.2, -0.4, 0.5 + 1e-6), (0.6, -0.4, 0.5 + 1e-6))
+    disc = KeepOutCylinder("disc", (0.4, -0.4), 0.1, 0.4, 0.4005)  # 0.5 mm thick: crossed obliquely
+    verdict = judge_path([disc], (0.35, -0.35, 0.3), (0.45, -0.42, 0.6))
+    assert not verdict and verdict.check == "path" and "'disc'" in verdict.reason
+
+
+def test_segments_starting_or_ending_on_a_face():
+    box = KeepOutBox("shelf", (0.3, -0.5, 0.3), (0.5, -0.3, 0.5))
+    other = KeepOutBox("bin", (0.3, -0.5, 0.6), (0.5, -0.3, 0.7))
+    assert judge_path([box], (0.4, -0.4, 0.5), (0.4, -0.4, 0.55))  # from the top face, up and away
+    # Starting on a face is starting inside (volumes are closed): the arm may leave, through the box...
+    assert judge_path([box], (0.4, -0.4, 0.5), (0.4, -0.4, 0.25))
+    # ...but may not enter another volume afterwards, even one whose face the goal sits just beyond.
+    verdict = judge_path([box, other], (0.4, -0.4, 0.5), (0.4, -0.4, 0.7 + 1e-6))
+    assert not verdict and verdict.check == "path" and "'bin'" in verdict.reason
+    verdict = judge_path([box], (0.4, -0.4, 0.55), (0.4, -0.4, 0.5))  # the goal on the face is inside
+    assert not verdict and verdict.check == "keep_out"
+    assert judge_path([box], (0.4, -0.4, 0.55), (0.4, -0.4, 0.5 + 1e-6))  # stops 1 µm short of it
+    assert not judge_path([box], (0.4, -0.4, 0.25), (0.4, -0.4, 0.5 + 1e-6))  # comes through it from below
+
+
+def test_zero_length_paths():
+    box = KeepOutBox("shelf", (0.3, -0.5, 0.3), (0.5, -0.3, 0.5))
+    post = KeepOutCylinder("post", (0.4, -0.4), 0.1, 0.2, 0.25)
+    for point in ((0.4, -0.4, 0.5 + 1e-6), (0.5 + 5e-9, -0.4, 0.4), (0.1, 0.1, 0.1)):
+        assert judge_path([box, post], point, point), point
+    for volume, inside, outside in ((box, (0.4, -0.4, 0.4), (0.6, -0.4, 0.4)),
+                                    (post, (0.4, -0.4, 0.22), (0.4, -0.4, 0.3))):
+        assert volume.segment_span(inside, inside) == (0.0, 1.0)
+        assert volume.segment_span(outside, outside) is None
+
+
+def test_starting_inside_touching_volumes_may_leave_both_but_not_reenter():
+    low = KeepOutBox("low", (0.3, -0.5, 0.3), (0.5, -0.3, 0.5))
+    high = KeepOutBox("high", (0.3, -0.5, 0.5), (0.5, -0.3, 0.6))  # shares low's top face
+    far = KeepOutCylinder("far", (0.4, -0.4), 0.05, 0.8, 0.9)
+    assert judge_path([high, low], (0.4, -0.4, 0.4), (0.4, -0.4, 0.7))  # low, straight into high, out
+    verdict = judge_path([far, high, low], (0.4, -0.4, 0.4), (0.4, -0.4, 0.95))
+    assert not verdict and verdict.check == "path" and "'far'" in verdict.reason
+    verdict = judge_path([far, high], (0.4, -0.4, 0.2), (0.4, -0.4, 0.95))  # from outside: the first one met
+    assert not verdict and "'high'" in verdict.reason
+
+
+def test_a_corrupt_arm_position_is_refused_not_raised():
+    for arm in ((1e300, 0.0, 0.0), (0.0, -1e200, 0.3), (150.0, 0.0, 0.0)):
+        verdict, _ = judge(goal(), arm=arm)
+        assert not verdict and verdict.check == "arm" and "not valid" in verdict.reason
+
+
+# Volumes of every thickness from 1 µm, segments from anywhere, from the volume's faces and corners, or of length 0.
+sizes = st.one_of(st.floats(1e-6, 5e-3), st.floats(0.01, 0.5))
+centre = st.floats(-0.5, 0.5)
+boxes = st.builds(lambda lo, size: KeepOutBox("box", lo, tuple(a + s for a, s in zip(lo, size))),
+                  st.tuples(centre, centre, centre), st.tuples(sizes, sizes, sizes))
+cylinders = st.builds(lambda xy, r, z, h: KeepOutCylinder("cylinder", xy, r, z, z + h),
+                      st.tuples(centre, centre), sizes, centre, sizes)
+free_points = st.tuples(*[st.floats(-1.0, 1.0)] * 3)
+
+
+@st.composite
+def segment_near(draw, volume):
+    """Ends anywhere, on the volume's faces, corners or rims, equal, or the end beyond the volume's inside."""
+    fractions = draw(st.tuples(*[st.floats(0, 1)] * 3))
+
+    def point():
+        if isinstance(volume, KeepOutBox):
+            lo, hi = np.array(volume.min_m), np.array(volume.max_m)
+            on_surface = lo + np.array(draw(st.tuples(*[st.floats(0, 1)] * 3))) * (hi - lo)
+            axis, side = draw(st.integers(0, 2)), draw(st.integers(0, 1))
+            on_surface[axis] = (lo, hi)[side][axis]
+            corner = np.where(draw(st.tuples(*[st.booleans()] * 3)), hi, lo)
+        else:
+            angle, height = draw(st.floats(0, 2 * np.pi)), draw(st.floats(0, 1))
+            rim = np.array([*np.add(volume.center_xy_m, volume.radius_m * np.array([np.cos(angle), np.sin(angle)])),
+                            (volume.z_min_m, volume.z_max_m)[draw(st.integers(0, 1))]])
+            on_surface, corner = rim.copy(), rim
+            on_surface[2] = volume.z_min_m + height * (volume.z_max_m - volume.z_min_m)
+        return tuple(draw(st.sampled_from([draw(free_points), tuple(on_surface), tuple(corner)])))
+
+    if isinstance(volume, KeepOutBox):
+        interior = np.add(volume.min_m, np.multiply(fractions, np.subtract(volume.max_m, volume.min_m)))
+    else:
+        radius, angle = volume.radius_m * fractions[0], 2 * np.pi * fractions[1]
+        interior = np.array([volume.center_xy_m[0] + radius * np.cos(angle),
+                             volume.center_xy_m[1] + radius * np.sin(angle),
+                             volume.z_min_m + fractions[2] * (volume.z_max_m - volume.z_min_m)])
+    start = point()
+    through = tuple(np.add(start, draw(st.floats(1.0, 3.0)) * np.subtract(interior, start)))
+    return start, draw(st.sampled_from([start, point(), through]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data(), volume=st.one_of(boxes, cylinders))
+def test_segment_span_is_exactly_the_part_inside(data, volume):
+    start, end = data.draw(segment_near(volume))
+    span, grown = volume.segment_span(start, end), volume.segment_span(start, end, grow_m=1e-9)
+    t, points = samples_on(start, end)
+    inside = distance_to(volume, points) == 0.0
+    if isinstance(volume, KeepOutBox):
+        gap_m = box_segment_distance(volume, start, end)
+    else:  # distance to a convex volume is convex along the segment
+        gap_m = float(min(minimize_scalar(lambda s: distance_to(volume, np.add(start, s * np.subtract(end, start)))[0],
+                                          bounds=(0.0, 1.0), method="bounded", options={"xatol": 1e-12}).fun,
+                          *distance_to(volume, points)))
+    if gap_m > 1e-9:
+        assert span is None, (gap_m, span)
+    if gap_m > 1e-8:
+        assert grown is None, (gap_m, grown)
+    for t_in, t_out in [s for s in (span, grown) if s is not None]:
+        assert 0.0 <= t_in <= t_out <= 1.0
+        ends = np.add(start, np.array([t_in, (t_in + t_out) / 2, t_out])[:, None] * np.subtract(end, start))
+        assert np.all(distance_to(volume, ends) <= 1e-8), distance_to(volume, ends)
+    # Grown by a nanometre, the span holds every point of the volume, even where the segment only touches it.
+    # Ungrown, rounding may lose a touch or a few nm of a near-tangent chord (its ends are ill-conditioned
+    # there): that is why the path check grows the volumes.
+    if gap_m == 0.0 or inside.any():
+        assert grown is not None, gap_m
+        assert off_span_m(t[inside], grown, float(np.linalg.norm(np.subtract(end, start)))) <= 1e-12
+
+
+def off_span_m(t, span, length_m):
+    """How far (metres along the segment) the farthest of the parameters ``t`` lies outside ``span``."""
+    return float(np.max(np.maximum(span[0] - t, t - span[1]), initial=0.0)) * length_m
+
+
+@settings(max_examples=150, deadline=None)
+@given(data=st.data(), volumes=st.lists(st.one_of(boxes, cylinders), min_size=1, max_size=3))
+def test_the_path_check_agrees_with_a_dense_walk_along_the_path(data, volumes):
+    volumes = [replace(v, name=f"v{i}") for i, v in enumerate(volumes)]
+    start, target = data.draw(segment_near(volumes[0]))
+    if data.draw(st.booleans()):
+        target = data.draw(segment_near(volumes[-1]))[1]
+    verdict = judge_path(volumes, start, target)
+    distances = np.array([distance_to(v, samples_on(start, target)[1]) for v in volumes])
+    if verdict.check == "keep_out":
+        assert min(distance_to(v, target)[0] for v in volumes) == 0.0
+        return
+    # The oracle walks the path every 0.1 mm: it may leave the volumes it starts in, never enter one.
+    inside = (distances == 0.0).any(axis=0)
+    start_region = np.cumprod(inside).sum()
+    entered = inside[start_region:].any()
+    if entered:
+        assert verdict.check == "path", verdict.reason
+    if verdict.check == "path":  # unless the path passes within 0.1 mm of a volume, where the walk cannot tell
+        assert entered or ((distances > 0) & (distances <= 1e-4)).any(), verdict.reason
+    else:
+        assert verdict.check == "ok", verdict.reason

@@ -12,7 +12,7 @@ from pupil_plugin.simulator.depth_noise import DepthNoise
 from pupil_plugin.simulator.head_motion import default_head_pose, look_at
 from pupil_plugin.simulator.render_world import WorldRenderer
 from pupil_plugin.simulator.scene import default_scene_path, load_scene
-from pupil_plugin.simulator.world_camera import d435
+from pupil_plugin.simulator.world_camera import d435, r200
 
 CAMERA = d435()
 
@@ -207,6 +207,13 @@ def test_d435_preset_has_the_datasheet_field_of_view():
     edge = np.array([[0, 0], [W - 1, 0], [0, (H - 1) / 2], [W - 1, H - 1]], dtype=float)
     shift = np.linalg.norm(camera.color.undistort_pixels(edge) - edge, axis=1)
     assert 1 < shift.max() < 8
+
+
+def test_r200_preset_has_the_thesis_table_2_fields_of_view():
+    camera = r200()
+    for intrinsics, (h_deg, v_deg) in ((camera.color, (70.0, 43.0)), (camera.depth, (56.0, 43.0))):
+        assert np.degrees(2 * np.arctan(intrinsics.width / 2 / intrinsics.fx)) == pytest.approx(h_deg, abs=0.1)
+        assert np.degrees(2 * np.arctan(intrinsics.height / 2 / intrinsics.fy)) == pytest.approx(v_deg, abs=0.1)
 
 
 def test_seeded_renders_are_deterministic(scene):

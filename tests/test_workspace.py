@@ -225,3 +225,28 @@ def test_lookups_raise_key_error_for_unknown_names(ws):
 def test_loaded_arrays_are_read_only(ws):
     with pytest.raises(ValueError):
         ws.static_marker(0).T_world_marker[0, 3] = 1.0
+
+
+def test_every_shipped_target_goal_is_one_the_daemon_takes_from_home():
+    # A goal the envelope refuses (the Jaco²'s 0.9 m reach, a keep-out volume, the workspace box) would be a marker
+    # the user can select but the arm never goes to. The two far corners' goals are pulled in for that.
+    from robot_daemon.config import config_from_dict
+    from robot_daemon.jaco2_kinematics import J2N6S300, forward
+    from robot_daemon.safety_envelope import EnvelopeState, check_goal
+    from shared.geometry import quat_from_matrix
+    from shared.messages import GoalPose
+
+    workspace = load_workspace(default_workspace_path())
+    safety = config_from_dict({}).safety
+    home_m = forward(J2N6S300.home_q_rad)[:3, 3]
+    now_ns = 1_765_000_000_000_000_000
+    targets = [m.id for m in workspace.static_markers if m.target]
+    assert len(targets) == 14
+    for sequence, marker_id in enumerate(targets, start=1):
+        T = workspace.goal_world(marker_id)
+        goal = GoalPose(sequence=sequence, t_unix_ns=now_ns, position_m=tuple(T[:3, 3]),
+                        orientation_wxyz=tuple(quat_from_matrix(T[:3, :3])), method="closest_marker",
+                        target_id=f"marker:{marker_id}", quality=1.0, tracker_id="t1")
+        verdict, _ = check_goal(goal, EnvelopeState(), safety, now_unix_ns=now_ns, now_monotonic_s=100.0,
+                                arm_position_m=tuple(home_m))
+        assert verdict, f"marker {marker_id}: {verdict.reason}"

@@ -4,7 +4,8 @@ The model is the thesis' own measurement (§3.2.2, Table 1: a wall orthogonal to
 
 - **Bias.** The camera reads a wall at 750 mm as 740.6 mm and one at 2750 mm as 2838.9 mm. The thesis corrects this
   with Eq. 4.1, ``ẑ = −0.0158 z³ + 0.0798 z² + 0.8361 z + 0.0933``; the simulated raw depth is that polynomial's
-  inverse of the true depth, so applying Eq. 4.1 to it gives back the truth (to the polynomial's own fit, Table 4).
+  inverse of the true depth, so applying Eq. 4.1 to it gives back the truth exactly (the real camera keeps the
+  residual bias of Table 4, up to 1.6 mm, which the simulator leaves out).
 - **Noise.** Gaussian, independent per depth pixel and frame, with Table 1's standard deviation (2.0 mm at 0.75 m …
   29.3 mm at 2.75 m; ``depth_noise_model.depth_std_m`` interpolates it), held constant beyond the valid range.
 - **Range.** Values below 0.7 m or above 3.5 m are invalid (the thesis discards them).

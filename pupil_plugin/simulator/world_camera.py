@@ -83,12 +83,12 @@ def d435(color_size: tuple[int, int] = (1280, 720), depth_size: tuple[int, int] 
 
 
 def r200(color_size: tuple[int, int] = (1920, 1080), depth_size: tuple[int, int] = (640, 480)) -> WorldCameraModel:
-    """Intel RealSense R200, the thesis' camera: colour 70° × 43°, depth 59° × 46° (thesis Table 2)."""
+    """Intel RealSense R200, the thesis' camera: colour 70° × 43°, depth 56° × 43° (thesis Table 2)."""
     color = _intrinsics((1920, 1080), _focal_px(1920, 70.0), _focal_px(1080, 43.0), 0.0, 0.0,
                         (0.08, -0.16, 0.0, 0.0, 0.05))
     if tuple(color_size) != (1920, 1080):
         color = color.scaled_to(*color_size)
-    depth = _intrinsics(depth_size, _focal_px(depth_size[0], 59.0), _focal_px(depth_size[1], 46.0), 0.0, 0.0,
+    depth = _intrinsics(depth_size, _focal_px(depth_size[0], 56.0), _focal_px(depth_size[1], 43.0), 0.0, 0.0,
                         np.zeros(5))
     return WorldCameraModel("r200", color, depth)
 

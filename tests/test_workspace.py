@@ -69,9 +69,12 @@ def test_marker_7_goal_is_the_thesis_goal(ws):
 
 
 def test_default_goals_are_20_cm_up_tool_down(ws):
+    # The far corners #2 and #13 are the exception: 20 cm above them is out of the arm's reach, so they are pulled in.
+    pulled_in = {2: (-0.64, -0.55, 0.2), 13: (0.64, -0.55, 0.2)}
     for marker_id in ws.target_ids:
         marker = ws.static_marker(marker_id)
-        np.testing.assert_allclose(marker.T_world_goal[:3, 3], marker.center_world_m + (0, 0, 0.2), atol=1e-12)
+        expected = pulled_in.get(marker_id, marker.center_world_m + (0, 0, 0.2))
+        np.testing.assert_allclose(marker.T_world_goal[:3, 3], expected, atol=1e-12)
         np.testing.assert_allclose(marker.T_world_goal[:3, 2], (0, 0, -1), atol=1e-12)
         np.testing.assert_allclose(marker.box_size_m, (0.15, 0.15, 0.15))
 

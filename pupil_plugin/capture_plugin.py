@@ -38,6 +38,7 @@ from pyglui import ui
 
 from pupil_plugin import pupil_datums as datums
 from pupil_plugin.core.camera import CameraIntrinsics
+from pupil_plugin.core.depth_correction import THESIS_DEPTH_COEFFICIENTS, DepthCorrection
 from pupil_plugin.core.marker_targets import select_target, target_boxes
 from pupil_plugin.core.pipeline import Pipeline, PipelineConfig, PipelineStatus, WorldFrame
 from pupil_plugin.pipeline_runner import PipelineRunner
@@ -45,6 +46,8 @@ from pupil_plugin.plugin_settings import (
     INTERSECTION_SHAPES,
     MODES,
     PluginSettings,
+    depth_coefficients_from_text,
+    depth_coefficients_text,
     pipeline_config_from_settings,
     settings_from_init_dict,
     transport_from_settings,
@@ -64,7 +67,8 @@ _DUMMY_INTRINSICS_WARNING = ("the world camera has Pupil's dummy intrinsics (f =
 _CLOCK_CHANGE_S = 0.05  # Pupil time moved against Unix time by more than this: T / time sync changed the timebase
 _LINK_SETTINGS = {"enabled", "robot_id", "tracker_id", "zenoh_connect", "zenoh_config_path"}
 _PIPELINE_SETTINGS = {"mode", "workspace_path", "blink_profile_path", "intersection_shape", "radius_m",
-                      "cone_half_angle_deg", "offset_m", "stability_window_s", "worker_thread", "tracker_id"}
+                      "cone_half_angle_deg", "offset_m", "stability_window_s", "worker_thread", "tracker_id",
+                      "depth_correction"}
 _DEFAULTS = PluginSettings()
 #: The menu's sliders: setting, label, lowest, highest, step.
 _SLIDERS = (("radius_m", "Radius [m]", 0.005, 0.2, 0.005),
@@ -75,6 +79,10 @@ _SLIDERS = (("radius_m", "Radius [m]", 0.005, 0.2, 0.005),
 _FLOAT32_ROUNDING = 1e-6  # relative: float32's 6e-8, grown by pyglui's step arithmetic
 _SLIDER_GRIDS = {name: (low, high, step) for name, _label, low, high, step in _SLIDERS}
 _MODE_LABELS = {"closest_marker": "closest marker", "gaze_intersection": "gaze intersection"}
+#: The depth correction choices: value, label, coefficients (None: whatever the text field holds).
+_DEPTH_PRESETS = (("thesis", "thesis R200 (Eq. 4.1)", THESIS_DEPTH_COEFFICIENTS),
+                  ("identity", "none (identity, e.g. D400)", DepthCorrection.identity().coefficients),
+                  ("custom", "custom (typed below)", None))
 # Corner i of a box has the sign bits (x, y, z) of i; an edge joins corners that differ in one bit.
 _BOX_EDGES = tuple((i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1)
 
@@ -203,13 +211,38 @@ class Gaze_Robot_Control(Plugin):
             return False
         self._problems = []
         old, self.settings = self.settings, new
-        if getattr(old, name) == value:
+        if getattr(old, name) == getattr(new, name):
             return True
         if name in _PIPELINE_SETTINGS:
             self._needs_rebuild = True
         if name in _LINK_SETTINGS:
             self._restart_link()
         return True
+
+    def set_depth_correction_text(self, text: str) -> bool:
+        """The menu's depth polynomial field: comma-separated coefficients, highest power first (metres)."""
+        try:
+            coefficients = depth_coefficients_from_text(text)
+        except ValueError as exc:
+            self._problems = [str(exc)]
+            return False
+        return self.set_setting("depth_correction", coefficients)
+
+    def depth_correction_preset(self) -> str:
+        """Which of the menu's depth correction choices the setting is."""
+        correction = DepthCorrection(self.settings.depth_correction)
+        if correction.is_identity:
+            return "identity"
+        return "thesis" if correction.coefficients == THESIS_DEPTH_COEFFICIENTS else "custom"
+
+    def set_depth_correction_preset(self, preset: str) -> bool:
+        presets = {value: coefficients for value, _label, coefficients in _DEPTH_PRESETS}
+        if preset not in presets:
+            self._problems = [f"depth correction: unknown choice {preset!r}"]
+            return False
+        if presets[preset] is None:
+            return True  # "custom": the text field holds the coefficients
+        return self.set_setting("depth_correction", presets[preset])
 
     # --- start / stop -------------------------------------------------------------------------------
 
@@ -549,6 +582,15 @@ class Gaze_Robot_Control(Plugin):
                             ("zenoh_connect", "Daemon endpoint"), ("zenoh_config_path", "Zenoh config file")):
             params.append(ui.Text_Input(name, None, label=label, getter=self._setting(name),
                                         setter=self._setter(name)))
+        params.append(ui.Selector("depth_correction_preset", None, selection=[v for v, _l, _c in _DEPTH_PRESETS],
+                                  labels=[label for _v, label, _c in _DEPTH_PRESETS], label="Depth correction",
+                                  getter=self.depth_correction_preset,
+                                  setter=lambda preset: self._guard("setting the depth correction",
+                                                                    self.set_depth_correction_preset, preset)))
+        params.append(ui.Text_Input("depth_correction", None, label="Depth polynomial [m], highest power first",
+                                    getter=lambda: depth_coefficients_text(self.settings.depth_correction),
+                                    setter=lambda text: self._guard("setting depth_correction",
+                                                                    self.set_depth_correction_text, text)))
         params.append(ui.Switch("worker_thread", None, label="Pipeline on a worker thread",
                                 getter=self._setting("worker_thread"), setter=self._setter("worker_thread")))
         m.append(params)

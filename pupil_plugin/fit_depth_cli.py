@@ -12,7 +12,9 @@ over the valid depth (``--roi``, ``--range``), as the thesis did for its Table 1
 reads a CSV of ``true_m,measured_m[,std_m]`` rows (a header line is allowed).
 
 The fit maps measured depth to true depth; the table of residuals is printed and the coefficients are written
-as a TOML snippet (``[depth_correction]``, ``coefficients`` highest power first) to ``--out`` or stdout.
+as a TOML snippet (``[depth_correction]``, ``coefficients`` highest power first) to ``--out`` or stdout. The
+replay config takes that snippet as it is (pasted, or named by ``[pipeline] depth_correction``); the printed
+coefficient line is what the Capture/Player menu's "Depth polynomial" field takes.
 """
 
 from __future__ import annotations
@@ -122,6 +124,7 @@ def run(args) -> int:
     import numpy as np
 
     from pupil_plugin.core.depth_correction import fit_depth_correction
+    from pupil_plugin.plugin_settings import depth_coefficients_text
 
     if bool(args.wall) == bool(args.pairs):
         print("fit-depth: give either --wall captures or --pairs, not both or neither", file=sys.stderr)
@@ -151,8 +154,9 @@ def run(args) -> int:
     for t, m, s, c, r in zip(fit.true_m, fit.measured_m, std_m, fit.corrected_m, fit.residuals_m):
         std = f"{s * 1000:7.1f}" if np.isfinite(s) else f"{'-':>7}"
         print(f"{t * 1000:9.1f} {m * 1000:12.1f} {std} {c * 1000:13.1f} {r * 1000:12.2f}")
-    print(f"RMS residual {fit.rms_m * 1000:.2f} mm; corrected = polyval(coefficients, measured), metres:")
-    print("  " + ", ".join(f"{c:.6g}" for c in fit.correction.coefficients))
+    print(f"RMS residual {fit.rms_m * 1000:.2f} mm; corrected = polyval(coefficients, measured), metres "
+          "(for the plugin menu's Depth polynomial field):")
+    print("  " + depth_coefficients_text(fit.correction.coefficients))
     comment = (f"fitted by gaze-robot fit-depth from {len(rows)} distances "
                f"({fit.true_m.min():.2f}-{fit.true_m.max():.2f} m), RMS residual {fit.rms_m * 1000:.2f} mm")
     snippet = fit.correction.to_toml(section=args.section, comment=comment)
@@ -163,6 +167,8 @@ def run(args) -> int:
             print(f"fit-depth: cannot write {args.out}: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
         print(f"wrote {args.out}")
+        if args.section == "depth_correction":
+            print("a replay config takes it pasted as it is, or named as [pipeline] depth_correction = \"<file>\"")
     else:
         print(snippet, end="")
     return EXIT_OK

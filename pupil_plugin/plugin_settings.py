@@ -7,20 +7,23 @@ lenient — an unknown key or a bad value is reported and replaced by its defaul
 ``cls(g_pool, **p.get_init_dict()).get_init_dict() == p.get_init_dict()``. Changing one setting from the menu is
 strict (:meth:`PluginSettings.replace` raises ``ValueError`` naming the setting), so the menu can say why.
 
-Everything here is msgpack-native (str, bool, float) because Pupil saves it with msgpack. Pure module: file
-reads only (workspace, blink profile, Zenoh config TOML).
+Everything here is msgpack-native (str, bool, float, a list of floats) because Pupil saves it with msgpack. Pure
+module: file reads only (workspace, blink profile, Zenoh config TOML).
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 from pupil_plugin.core.blink_profile import BlinkProfile, ProfileError, load_blink_profile
 from pupil_plugin.core.decision import DecisionParams
+from pupil_plugin.core.depth_correction import THESIS_DEPTH_COEFFICIENTS, DepthCorrection
 from pupil_plugin.core.gaze_intersection import IntersectionParams
+from pupil_plugin.core.localization import LocalizerParams
 from pupil_plugin.core.pipeline import PipelineConfig
 from pupil_plugin.core.stability_window import StabilityParams
 from pupil_plugin.core.workspace import default_workspace_path, load_workspace, read_toml
@@ -33,6 +36,8 @@ __all__ = [
     "PluginSettings",
     "SettingsProblem",
     "settings_from_init_dict",
+    "depth_coefficients_from_text",
+    "depth_coefficients_text",
     "pipeline_config_from_settings",
     "transport_from_settings",
 ]
@@ -54,6 +59,55 @@ def _text(name: str, value) -> str:
     if not isinstance(value, str):
         raise ValueError(f"{name} must be a string, got {type(value).__name__}")
     return value
+
+
+def _depth_coefficients(value) -> tuple[float, ...]:
+    # A saved session holds a list (msgpack has no tuples); strings and bools are not coefficients even though
+    # numpy would read "1.5" and True as numbers.
+    if not isinstance(value, (list, tuple)):
+        raise ValueError("depth_correction must be a list of polynomial coefficients (highest power first, "
+                         f"depth in metres), got {value!r}")
+    for item in value:
+        if isinstance(item, bool) or not isinstance(item, numbers.Real):
+            raise ValueError(f"depth_correction coefficients must be numbers, got {item!r} in {value!r}")
+    try:
+        coefficients = tuple(float(item) for item in value)
+    except OverflowError:  # an integer beyond float range
+        raise ValueError(f"depth_correction coefficients must be finite, got {value!r}") from None
+    try:
+        return DepthCorrection(coefficients).coefficients
+    except ValueError as exc:
+        raise ValueError(f"depth_correction: {exc}") from None
+
+
+def depth_coefficients_from_text(text: str) -> tuple[float, ...]:
+    """Coefficients typed as ``"-0.0158, 0.0798, 0.8361, 0.0933"`` (brackets, as in fit-depth's TOML, allowed).
+
+    Raises ``ValueError`` naming the part that is not a finite number, or saying that there is none.
+    """
+    if not isinstance(text, str):
+        raise ValueError(f"depth_correction text must be a string, got {type(text).__name__}")
+    inner = text.strip()
+    if inner.startswith("[") and inner.endswith("]"):
+        inner = inner[1:-1]
+    if not inner.strip():
+        raise ValueError("depth_correction: no coefficients given (highest power first, e.g. '1, 0' for none)")
+    parts = [part.strip() for part in inner.split(",")]
+    if parts[-1] == "" and len(parts) > 1:
+        parts.pop()  # a trailing comma, as TOML arrays allow
+    coefficients = []
+    for part in parts:
+        try:
+            coefficients.append(float(part))
+        except ValueError:
+            raise ValueError(f"depth_correction: {part!r} is not a number (give comma-separated coefficients, "
+                             "highest power first, e.g. '1, 0' for none)") from None
+    return _depth_coefficients(coefficients)
+
+
+def depth_coefficients_text(coefficients) -> str:
+    """The text form :func:`depth_coefficients_from_text` reads back exactly."""
+    return ", ".join(repr(float(c)) for c in coefficients)
 
 
 @dataclass(frozen=True)
@@ -90,6 +144,11 @@ class PluginSettings:
     worker_thread : bool
         Run the pipeline on a worker thread that drops stale world frames (Capture default). Off: every frame is
         processed inside the world loop, which then waits for it.
+    depth_correction : tuple of float
+        The depth correction polynomial ``corrected_m = polyval(depth_correction, measured_m)``, highest power
+        first, metres (``DepthCorrection``; applied to marker depth and to gaze intersection). Default: the
+        thesis's R200 fit, Eq. 4.1; ``(1.0, 0.0)`` corrects nothing; ``gaze-robot fit-depth`` fits one for a
+        camera. Saved as a list.
     """
 
     enabled: bool = False
@@ -107,6 +166,7 @@ class PluginSettings:
     zenoh_config_path: str = ""
     eye_status_rate_hz: float = 30.0
     worker_thread: bool = True
+    depth_correction: tuple[float, ...] = THESIS_DEPTH_COEFFICIENTS
 
     def __post_init__(self):
         for name in ("enabled", "worker_thread"):
@@ -122,6 +182,7 @@ class PluginSettings:
             object.__setattr__(self, name, _finite(name, getattr(self, name), low=low, high=high))
         for name in ("workspace_path", "blink_profile_path", "zenoh_config_path", "zenoh_connect"):
             _text(name, getattr(self, name))
+        object.__setattr__(self, "depth_correction", _depth_coefficients(self.depth_correction))
         check_id(self.tracker_id, name="tracker_id")
         TrackerKeys(self.tracker_id, self.robot_id)  # also refuses the reserved robot id "tracker"
         if not self.zenoh_connect.startswith(_ENDPOINT_PROTOCOLS) or " " in self.zenoh_connect:
@@ -137,7 +198,10 @@ class PluginSettings:
 
     def to_init_dict(self) -> dict:
         """msgpack-native dict of every setting (what ``get_init_dict()`` returns)."""
-        return asdict(self)
+        init = asdict(self)
+        # A list is what msgpack gives back: a saved and reloaded session compares equal.
+        init["depth_correction"] = list(self.depth_correction)
+        return init
 
     @property
     def keys(self) -> TrackerKeys:
@@ -199,8 +263,9 @@ def pipeline_config_from_settings(settings: PluginSettings) -> PipelineConfig | 
         intersection = replace(IntersectionParams(), mode=settings.intersection_shape, radius_m=settings.radius_m,
                                cone_half_angle_deg=settings.cone_half_angle_deg)
         mode = GoalMethod(settings.mode)
+        localizer = replace(LocalizerParams(), correction=DepthCorrection(settings.depth_correction))
         return PipelineConfig(
-            workspace=workspace, profile=profile, mode=mode, intersection=intersection,
+            workspace=workspace, profile=profile, mode=mode, localizer=localizer, intersection=intersection,
             stability=replace(StabilityParams(), window_s=settings.stability_window_s),
             decision=replace(DecisionParams(mode=mode), offset_m=settings.offset_m),
         )

@@ -9,11 +9,15 @@ Sections:
 
 ``[pipeline]``
     ``mode`` (``"closest_marker"`` or ``"gaze_intersection"``), ``workspace`` and ``blink_profile`` (paths,
-    relative to the config file), ``tracker_id``, ``min_gaze_confidence``, ``max_gaze_gap_s``.
+    relative to the config file), ``tracker_id``, ``min_gaze_confidence``, ``max_gaze_gap_s``,
+    ``depth_correction`` (a path: the file ``gaze-robot fit-depth --out`` wrote).
 ``[localizer]`` (with ``[localizer.tracking]``, ``[localizer.depth]``, ``[localizer.correction]``),
 ``[intersection]``, ``[stability]``, ``[decision]``
     The fields of ``LocalizerParams``, ``IntersectionParams``, ``StabilityParams`` and ``DecisionParams`` (whose
     ``mode`` is ``[pipeline] mode``), by name.
+``[depth_correction]``
+    ``coefficients``: the snippet ``gaze-robot fit-depth`` prints, pasted as it is; the same as
+    ``[localizer.correction]``. The depth correction may be given in one of these three places only.
 ``[replay]``
     ``openness``: ``"auto"`` (the recorded openness stream if there is one, else the eye videos), ``"video"`` or
     ``"recorded"``.
@@ -37,6 +41,7 @@ from pathlib import Path
 
 from pupil_plugin.core.blink_profile import BlinkProfile, ProfileError, load_blink_profile
 from pupil_plugin.core.decision import DecisionParams
+from pupil_plugin.core.depth_correction import DepthCorrection
 from pupil_plugin.core.gaze_intersection import IntersectionParams
 from pupil_plugin.core.localization import LocalizerParams
 from pupil_plugin.core.pipeline import PipelineConfig
@@ -49,8 +54,10 @@ from shared.transport import TransportConfig
 __all__ = ["OPENNESS_SOURCES", "PublishSettings", "ReplayConfig", "load_replay_config", "replay_config_from_dict"]
 
 OPENNESS_SOURCES = ("auto", "video", "recorded")
-_SECTIONS = ("pipeline", "localizer", "intersection", "stability", "decision", "replay", "publish", "zenoh")
-_PIPELINE_KEYS = ("mode", "workspace", "blink_profile", "tracker_id", "min_gaze_confidence", "max_gaze_gap_s")
+_SECTIONS = ("pipeline", "localizer", "intersection", "stability", "decision", "depth_correction", "replay",
+             "publish", "zenoh")
+_PIPELINE_KEYS = ("mode", "workspace", "blink_profile", "tracker_id", "min_gaze_confidence", "max_gaze_gap_s",
+                  "depth_correction")
 _PARAMS = {"localizer": LocalizerParams, "intersection": IntersectionParams, "stability": StabilityParams,
            "decision": DecisionParams}
 
@@ -163,6 +170,9 @@ def replay_config_from_dict(data: Mapping, *, source: str = "<memory>", base_dir
         if section == "decision":
             values["mode"] = GoalMethod(mode)
         params[section] = _construct(cls, values, source, section)
+    correction = _depth_correction(data, pipeline, source, base)
+    if correction is not None:
+        params["localizer"] = dataclasses.replace(params["localizer"], correction=correction)
     extra = {}
     for key, check in (("min_gaze_confidence", _number), ("max_gaze_gap_s", _number)):
         if key in pipeline:
@@ -273,6 +283,44 @@ def _construct(cls, values: dict, source: str, section: str):
         return cls(**values)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{source}: {section}: {exc}") from None
+
+
+def _read_toml(path: Path, source: str, key: str) -> Mapping:
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except OSError as exc:
+        raise ValueError(f"{source}: {key}: cannot read {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{source}: {key}: {path} is not valid TOML: {exc}") from None
+
+
+def _depth_correction(data: Mapping, pipeline: Mapping, source: str, base: Path) -> DepthCorrection | None:
+    """The correction of ``[depth_correction]`` or of the file ``[pipeline] depth_correction`` names (fit-depth's
+    snippet either way), or None; ``[localizer.correction]`` is read with the other localizer fields."""
+    given = [key for key, present in (("[depth_correction]", "depth_correction" in data),
+                                      ("[pipeline] depth_correction", "depth_correction" in pipeline),
+                                      ("[localizer.correction]", "correction" in data.get("localizer", {})))
+             if present]
+    if len(given) > 1:
+        _fail(source, "", f"the depth correction is given twice ({' and '.join(given)}); keep one")
+    if "depth_correction" in data:
+        table, where = data["depth_correction"], source
+    elif "depth_correction" in pipeline:
+        path = _path(pipeline["depth_correction"], source, "pipeline.depth_correction", base)
+        included = _read_toml(path, source, "pipeline.depth_correction")
+        where = f"{source}: pipeline.depth_correction: {path}"
+        _known(included, where, "", ("depth_correction",))
+        if "depth_correction" not in included:
+            _fail(where, "", "no [depth_correction] table (what gaze-robot fit-depth --out writes)")
+        table = included["depth_correction"]
+    else:
+        return None
+    table = _table(table, where, "depth_correction")
+    values = _dataclass_values(DepthCorrection, table, where, "depth_correction")
+    if "coefficients" not in values:
+        _fail(where, "depth_correction", "no coefficients")
+    return _construct(DepthCorrection, values, where, "depth_correction")
 
 
 def _publish(data: Mapping, source: str) -> PublishSettings:

@@ -15,6 +15,7 @@ pupil_host.install()
 
 from pupil_plugin import pupil_datums as datums  # noqa: E402
 from pupil_plugin.capture_plugin import OPENNESS_PARAMS_SUBJECT, Gaze_Robot_Control, world_intrinsics  # noqa: E402
+from pupil_plugin.core.depth_correction import THESIS_DEPTH_COEFFICIENTS, DepthCorrection  # noqa: E402
 from pupil_plugin.core.pipeline import Pipeline, PipelineConfig, WorldFrame  # noqa: E402
 from pupil_plugin.eye_plugin import Gaze_Robot_Eye_Openness  # noqa: E402
 from pupil_plugin.recording import PldataReader  # noqa: E402
@@ -280,6 +281,46 @@ def test_menu_edits_change_settings_and_refuse_bad_values(hosts):
     elements["tracker_id"].set("bad id!")
     assert plugin.settings.tracker_id == "tracker" and "tracker_id" in plugin.status_lines()["settings"]
     assert Gaze_Robot_Control(world.g_pool, **plugin.get_init_dict()).get_init_dict() == plugin.get_init_dict()
+
+
+def test_menu_depth_correction_choice_and_polynomial_reach_the_pipeline_and_the_session(hosts):
+    world, _eye = hosts
+    plugin = world.add(Gaze_Robot_Control, dict(INLINE))
+    elements = {getattr(e, "attribute_name", None): e for e in plugin.menu.walk()}
+    choice, text = elements["depth_correction_preset"], elements["depth_correction"]
+    assert isinstance(choice, pupil_host.Selector) and isinstance(text, pupil_host.Text_Input)
+    assert choice.value == "thesis" and text.value == "-0.0158, 0.0798, 0.8361, 0.0933"
+    world.step()
+    assert plugin._runner.pipeline.config.localizer.correction == DepthCorrection()
+
+    choice.set("identity")  # a D400: no R200 bias to correct
+    assert plugin.settings.depth_correction == (1.0, 0.0) and text.value == "1.0, 0.0"
+    world.step()
+    assert plugin._runner.pipeline.config.localizer.correction.is_identity
+    choice.set("thesis")
+    assert plugin.settings.depth_correction == THESIS_DEPTH_COEFFICIENTS and choice.value == "thesis"
+    choice.set("identity")
+
+    text.set("[0.004, 0.99, 0.012]")  # typed, or pasted from fit-depth's TOML
+    assert plugin.settings.depth_correction == (0.004, 0.99, 0.012) and choice.value == "custom"
+    choice.set("custom")  # nothing to choose: the field holds it
+    assert plugin.settings.depth_correction == (0.004, 0.99, 0.012)
+    world.step()
+    assert plugin._runner.pipeline.config.localizer.correction.coefficients == (0.004, 0.99, 0.012)
+    assert plugin.status_lines()["settings"] == "Settings OK"
+
+    for bad in ("0.004 0.99", "", "1, nan"):
+        text.set(bad)
+        assert plugin.settings.depth_correction == (0.004, 0.99, 0.012)
+        assert "depth_correction" in plugin.status_lines()["settings"], bad
+    assert not plugin.set_depth_correction_preset("r300") and "r300" in plugin.status_lines()["settings"]
+    assert not plugin._faults
+
+    session = world.close()  # saved through msgpack, as Pupil does
+    assert session[0][1]["depth_correction"] == [0.004, 0.99, 0.012]
+    reloaded = Gaze_Robot_Control(world.g_pool, **session[0][1])
+    assert reloaded.settings.depth_correction == (0.004, 0.99, 0.012) and reloaded.get_init_dict() == session[0][1]
+    reloaded.cleanup()
 
 
 def test_overlay_draws_markers_gaze_and_the_selected_box(hosts, session):

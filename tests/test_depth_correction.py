@@ -18,6 +18,7 @@ from pupil_plugin.core.depth_correction import (
     fit_depth_correction,
     wall_statistics,
 )
+from pupil_plugin.plugin_settings import PluginSettings, depth_coefficients_from_text
 from pupil_plugin.recording.depth import DepthWriter
 
 # Thesis Table 1 (measured wall depth, 100 frames) and Table 4 (after the correction), millimetres.
@@ -250,6 +251,19 @@ def test_pairs_from_csv_with_a_header_and_weights(tmp_path, capsys):
     expected = np.polyfit(TABLE1_MEAN_M, TRUE_M, 3, w=1 / np.array(std))  # inverse-variance least squares
     np.testing.assert_allclose(snippet["depth_correction"]["coefficients"], expected, rtol=1e-5)
     assert "2750.0" in out and "2838.9" in out
+
+
+def test_the_printed_coefficients_are_what_the_plugin_menu_takes_exactly(tmp_path, capsys):
+    table = tmp_path / "walls.csv"
+    table.write_text("".join(f"{t},{m}\n" for t, m in zip(TRUE_M, TABLE1_MEAN_M)))
+    assert main(["fit-depth", "--pairs", str(table), "--out", str(tmp_path / "dc.toml")]) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    line = lines[next(i for i, text in enumerate(lines) if "menu" in text) + 1]
+    coefficients = tomllib.loads((tmp_path / "dc.toml").read_text())["depth_correction"]["coefficients"]
+    assert depth_coefficients_from_text(line) == tuple(coefficients)  # full precision, not 6 digits
+    assert PluginSettings().replace(depth_correction=coefficients).depth_correction == tuple(coefficients)
+    assert "[pipeline] depth_correction" in out
 
 
 @pytest.mark.parametrize(

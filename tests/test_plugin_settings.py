@@ -2,18 +2,29 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import msgpack
+import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
 from pupil_plugin.core.blink_profile import BlinkProfile, save_blink_profile
+from pupil_plugin.core.depth_correction import THESIS_DEPTH_COEFFICIENTS, DepthCorrection
 from pupil_plugin.core.eye_openness import OpennessParams
+from pupil_plugin.core.gaze_intersection import intersect_gaze_with_depth, pixel_rays
+from pupil_plugin.core.gaze_ray import GazeRay
+from pupil_plugin.core.localization import LocalizerParams
 from pupil_plugin.plugin_settings import (
     PluginSettings,
+    depth_coefficients_from_text,
+    depth_coefficients_text,
     pipeline_config_from_settings,
     settings_from_init_dict,
     transport_from_settings,
 )
+from pupil_plugin.simulator.head_motion import default_head_pose
+from pupil_plugin.simulator.world_camera import d435
 from shared.messages import GoalMethod
 
 VALUES = st.one_of(st.none(), st.booleans(), st.integers(-10, 10), st.floats(allow_nan=True), st.text(max_size=8),
@@ -79,3 +90,80 @@ def test_transport_is_a_client_with_the_tracker_lease(tmp_path):
     (tmp_path / "z.toml").write_text('[zenoh]\nconnect = ["tcp/127.0.0.1:7600"]\n')
     t = transport_from_settings(PluginSettings(zenoh_config_path=str(tmp_path / "z.toml")))
     assert t.connect == ("tcp/127.0.0.1:7600",) and t.mode == "client"
+
+
+# --- the depth correction polynomial -----------------------------------------------------------------------------
+
+def test_depth_correction_defaults_to_the_thesis_and_survives_a_saved_session():
+    assert PluginSettings().depth_correction == THESIS_DEPTH_COEFFICIENTS == (-0.0158, 0.0798, 0.8361, 0.0933)
+    s = PluginSettings(depth_correction=[0.002, 0.99, 0.01])
+    assert s.depth_correction == (0.002, 0.99, 0.01)
+    saved = msgpack.unpackb(msgpack.packb(s.to_init_dict(), use_bin_type=True), raw=False)  # as Pupil saves it
+    assert saved == s.to_init_dict() and saved["depth_correction"] == [0.002, 0.99, 0.01]
+    assert settings_from_init_dict(saved) == (s, ())
+    assert s.replace(depth_correction=(1, 0)).depth_correction == (1.0, 0.0)
+
+
+@pytest.mark.parametrize("value, message", [
+    ([], "not empty"), ([1.0, float("nan")], "finite"), ((float("inf"),), "finite"), ([10**400, 0], "finite"),
+    ("1, 0", "list of polynomial coefficients"), (None, "list of polynomial coefficients"), (1.0, "list"),
+    ([True, 0.0], "numbers"), (["1", "0"], "numbers"), ([[1.0], [0.0]], "numbers"),
+])
+def test_bad_depth_corrections_are_refused_with_a_reason(value, message):
+    with pytest.raises(ValueError, match=f"depth_correction.*{message}"):
+        PluginSettings().replace(depth_correction=value)
+    s, problems = settings_from_init_dict({"depth_correction": value})
+    assert s.depth_correction == THESIS_DEPTH_COEFFICIENTS
+    assert len(problems) == 1 and "'depth_correction'" in problems[0] and "using the default" in problems[0]
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=1, max_size=6))
+def test_depth_coefficients_text_reads_back_exactly(coefficients):
+    text = depth_coefficients_text(coefficients)
+    assert depth_coefficients_from_text(text) == tuple(coefficients)
+
+
+def test_depth_coefficients_text_takes_what_fit_depth_prints():
+    assert depth_coefficients_from_text(" -0.0158,0.0798 , 0.8361, 0.0933 ") == THESIS_DEPTH_COEFFICIENTS
+    assert depth_coefficients_from_text("[0.0, 1.0, 0.0]") == (0.0, 1.0, 0.0)  # fit-depth's TOML array
+    assert depth_coefficients_from_text("1, 0,") == (1.0, 0.0)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("", "no coefficients"), ("[ ]", "no coefficients"), ("1 0", "'1 0' is not a number"),
+    ("1,,0", "'' is not a number"), ("1; 0", "'1; 0' is not a number"), ("nan, 1", "finite"), ("1e999", "finite"),
+])
+def test_bad_depth_coefficient_text_says_why(text, message):
+    with pytest.raises(ValueError, match=message):
+        depth_coefficients_from_text(text)
+
+
+@pytest.mark.parametrize("coefficients", [THESIS_DEPTH_COEFFICIENTS, (1.0, 0.0), (0.001, 0.995, 0.004)])
+def test_the_depth_correction_setting_reaches_the_localizer(coefficients):
+    config = pipeline_config_from_settings(PluginSettings(depth_correction=coefficients))
+    assert config.localizer.correction == DepthCorrection(coefficients)
+    assert replace(config.localizer, correction=LocalizerParams().correction) == LocalizerParams()
+
+
+def test_identity_correction_puts_the_gaze_point_of_an_unbiased_camera_on_the_target():
+    """A D400-like camera (exact depth of the table plane): the thesis's R200 polynomial pulls the gaze point at
+    marker #7 several cm off; the identity setting leaves it on the target (geometry is the oracle)."""
+    camera = d435((848, 480)).color
+    T_world_camera = default_head_pose()
+    R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
+    rays_world = pixel_rays(camera) @ R.T
+    z_camera = -t[2] / rays_world[..., 2]  # the table plane z_world = 0
+    depth_m = np.where(z_camera > 0, z_camera, 0.0).astype(np.float32)
+    target_world_m = np.array([0.0, -0.6, 0.0])
+    direction = R.T @ (target_world_m - t)
+    ray = GazeRay(np.zeros(3), direction / np.linalg.norm(direction), 0.0, 1.0)
+
+    def error_m(coefficients):
+        config = pipeline_config_from_settings(PluginSettings(depth_correction=coefficients))
+        hit = intersect_gaze_with_depth(ray, depth_m, camera, config.intersection_params,
+                                        correction=config.localizer.correction)
+        return np.linalg.norm(R @ hit.point_m + t - target_world_m)
+
+    assert error_m((1.0, 0.0)) < 0.002
+    assert error_m(THESIS_DEPTH_COEFFICIENTS) > 0.02

@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import argparse
+import tomllib
+
+import numpy as np
 import pytest
 
+from pupil_plugin import fit_depth_cli
 from pupil_plugin.core.blink_profile import BlinkProfile, save_blink_profile
+from pupil_plugin.core.depth_correction import THESIS_DEPTH_COEFFICIENTS
+from pupil_plugin.core.localization import LocalizerParams
+from pupil_plugin.core.pipeline import Pipeline
 from pupil_plugin.core.workspace import default_workspace_path
 from pupil_plugin.replay_config import ReplayConfig, load_replay_config, replay_config_from_dict
 from shared.messages import GoalMethod
@@ -168,3 +176,92 @@ def test_not_toml_is_refused(tmp_path):
 def test_a_missing_file_raises_oserror(tmp_path):
     with pytest.raises(OSError):
         load_replay_config(tmp_path / "absent.toml")
+
+
+# --- the depth correction gaze-robot fit-depth writes --------------------------------------------------------------
+
+TRUE_M = (0.75, 1.25, 1.75, 2.25, 2.75)
+
+
+def measured_from_true(true_m):
+    """A camera that reads 1.5 % long plus 4 mm (its bias is the oracle the fit must undo)."""
+    return 1.015 * np.asarray(true_m) + 0.004
+
+
+@pytest.fixture
+def fitted(tmp_path):
+    """``gaze-robot fit-depth --pairs walls.csv --degree 1 --out fit/depth_correction.toml``: (path, snippet)."""
+    (tmp_path / "fit").mkdir()
+    pairs = tmp_path / "walls.csv"
+    pairs.write_text("".join(f"{t},{m}\n" for t, m in zip(TRUE_M, measured_from_true(TRUE_M))))
+    out = tmp_path / "fit" / "depth_correction.toml"
+    parser = argparse.ArgumentParser()
+    fit_depth_cli.add_arguments(parser)
+    assert fit_depth_cli.run(parser.parse_args(["--pairs", str(pairs), "--degree", "1", "--out", str(out)])) == 0
+    return out, out.read_text(encoding="utf-8")
+
+
+def corrects_the_camera(correction) -> None:
+    measured = measured_from_true(np.linspace(0.8, 2.7, 9))
+    np.testing.assert_allclose(correction.apply(measured), np.linspace(0.8, 2.7, 9), atol=1e-9)
+
+
+def test_fit_depths_snippet_pasted_as_is_becomes_the_pipelines_correction(tmp_path, fitted):
+    _path, snippet = fitted
+    config = load_replay_config(write(tmp_path, '[pipeline]\nmode = "gaze_intersection"\n\n' + snippet))
+    coefficients = tomllib.loads(snippet)["depth_correction"]["coefficients"]
+    assert config.pipeline.localizer.correction.coefficients == tuple(coefficients)
+    corrects_the_camera(config.pipeline.localizer.correction)
+    # what the replay builds from it (gaze intersection reads the same field)
+    assert Pipeline(config.pipeline, tracker_id=config.tracker_id).config.localizer.correction == \
+        config.pipeline.localizer.correction
+    assert config.pipeline.localizer.method == LocalizerParams().method  # the rest of [localizer] untouched
+
+
+def test_fit_depths_file_named_in_the_pipeline_section_is_read(tmp_path, fitted):
+    path, snippet = fitted
+    config = load_replay_config(write(tmp_path, '[pipeline]\ndepth_correction = "fit/depth_correction.toml"\n'))
+    assert config.pipeline.localizer.correction.coefficients == tuple(
+        tomllib.loads(snippet)["depth_correction"]["coefficients"])
+    corrects_the_camera(config.pipeline.localizer.correction)
+    absolute = load_replay_config(write(tmp_path, f"[pipeline]\ndepth_correction = '{path}'\n"))
+    assert absolute.pipeline.localizer == config.pipeline.localizer
+
+
+def test_without_a_depth_correction_the_thesis_polynomial_stays():
+    assert replay_config_from_dict({}).pipeline.localizer.correction.coefficients == THESIS_DEPTH_COEFFICIENTS
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[depth_correction]\ncoefficients = [1, 0]\n[localizer.correction]\ncoefficients = [1, 0]\n",
+     r"given twice \(\[depth_correction\] and \[localizer.correction\]\)"),
+    ("[pipeline]\ndepth_correction = 'fit/depth_correction.toml'\n[depth_correction]\ncoefficients = [1, 0]\n",
+     "given twice"),
+    ("[depth_correction]\ncoefficients = [1, 0]\ndegree = 1\n", "unknown key.*'degree'.*known: coefficients"),
+    ("[depth_correction]\n", "depth_correction: no coefficients"),
+    ("[depth_correction]\ncoefficients = []\n", "depth_correction.*not empty"),
+    ("[depth_correction]\ncoefficients = '1, 0'\n", "depth_correction.coefficients: must be an array"),
+    ("[depth_correction]\ncoefficients = [1, 'x']\n", r"depth_correction.coefficients\[1\]"),
+    ("[depth_correction]\ncoefficients = [nan]\n", "finite"),
+    ("depth_correction = [1, 0]\n", "depth_correction: must be a table"),
+    ("[pipeline]\ndepth_correction = 'absent.toml'\n", "pipeline.depth_correction: cannot read"),
+    ("[pipeline]\ndepth_correction = 3\n", "pipeline.depth_correction: must be a path"),
+])
+def test_bad_depth_corrections_name_the_key(tmp_path, fitted, text, message):
+    with pytest.raises(ValueError, match=message):
+        load_replay_config(write(tmp_path, text))
+
+
+@pytest.mark.parametrize("included, message", [
+    ("[depth_correction]\ncoefficients = [1, 0]\n[pipeline]\nmode = 'gaze_intersection'\n",
+     "unknown key.*'pipeline'.*in top level"),
+    ("[localizer.correction]\ncoefficients = [1, 0]\n", "unknown key"),
+    ("# nothing\n", r"no \[depth_correction\] table"),
+    ("[depth_correction\n", "not valid TOML"),
+    ("[depth_correction]\ncoefficients = [1, 0]\nx = 1\n", "'x'"),
+])
+def test_a_named_depth_correction_file_holds_only_the_snippet(tmp_path, included, message):
+    write(tmp_path, included, "dc.toml")
+    with pytest.raises(ValueError, match=message) as info:
+        load_replay_config(write(tmp_path, "[pipeline]\ndepth_correction = 'dc.toml'\n"))
+    assert "pipeline.depth_correction" in str(info.value) and "dc.toml" in str(info.value)

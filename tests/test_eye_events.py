@@ -10,10 +10,11 @@ import pytest
 from shared.messages import EyeStatus
 from pupil_plugin.core.blink_detector import Blink, DoubleBlink
 from pupil_plugin.core.blink_profile import BlinkProfile
+from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.command_gate import GateParams
 from pupil_plugin.core.eye_events import (EyeEventDetector, GazeSample, InvalidDatum, PupilSample,
                                           gaze_sample_from_pupil, pupil_sample_from_pupil)
-from pupil_plugin.core.fixation_detector import GazePoint
+from pupil_plugin.core.fixation_detector import FixationParams, GazePoint
 from pupil_plugin.core.pupil_blink_baseline import PupilConfidence
 from test_eye_synthetic import GazeTrack, deliberate_double_blink, gaze_samples, openness_stream
 
@@ -212,3 +213,19 @@ def test_on_the_simulators_eye_video_commanded_double_blinks_become_commands():
     assert len(out.commands) == 4
     for command, k in zip(out.commands, range(4)):
         assert abs(command.double_blink.first.onset_s - blinks[2 * k].t_half_closed_s) < 0.02
+
+
+def test_angular_fixation_waits_for_the_world_intrinsics_then_decides():
+    world = CameraIntrinsics(640, 360, np.array([[450.0, 0, 320.0], [0, 450.0, 180.0], [0, 0, 1]]), np.zeros(5))
+    detector = EyeEventDetector(BlinkProfile(fixation=FixationParams(method="angular")))
+    rng = np.random.default_rng(11)
+    still = [GazeSample(float(t), tuple(0.5 + rng.normal(0, 0.002, 2)), 0.95) for t in np.arange(0.0, 1.5, 1 / 120)]
+    before = [detector.add_gaze(g)[0] for g in still[:150]]
+    assert not any(s.is_fixating for s in before)
+    assert "intrinsics" in detector.fixation_state.reason and math.isnan(detector.fixation_state.dispersion_deg)
+    detector.set_world_intrinsics(world)
+    after = [detector.add_gaze(g)[0] for g in still[150:]]
+    assert all(s.is_fixating for s in after)
+    assert 0.0 < detector.fixation_state.dispersion_deg < 3.0
+    with pytest.raises(ValueError, match="CameraIntrinsics"):
+        detector.set_world_intrinsics(None)

@@ -152,9 +152,60 @@ def test_angular_variant_thresholds_degrees():
     assert not last.is_fixating and "deg" in last.reason
 
 
-def test_angular_method_needs_intrinsics():
-    with pytest.raises(ValueError, match="intrinsics"):
-        FixationDetector(FixationParams(method="angular"))
+def test_angular_method_without_intrinsics_waits_for_them_with_a_reason():
+    # A host learns the world intrinsics with its first frame; gaze before it must not break the detector.
+    rng = np.random.default_rng(7)
+    points = still(0.0, 1.3, (0.5, 0.5), rng, noise=0.004)
+    detector = FixationDetector(FixationParams(method="angular"))
+    states = run(detector, points[:-1])
+    assert not any(states) and all("intrinsics" in s.reason for s in states)
+    assert all(math.isnan(s.dispersion_deg) for s in states)
+    detector.set_intrinsics(WORLD)
+    last = detector.update(points[-1])  # the window so far is re-projected through the new intrinsics
+    assert last and last.reason == ""
+    window = [p.norm_pos for p in points if p.t_pupil_s >= points[-1].t_pupil_s - 1.0 - 1e-9]
+    oracle = np.degrees(np.arccos(np.clip(1.0 - pdist(rays_from_norm_pos(window, WORLD), "cosine"), -1, 1))).max()
+    assert last.dispersion_deg == pytest.approx(oracle, abs=1e-6)
+
+
+def test_set_intrinsics_needs_camera_intrinsics():
+    with pytest.raises(ValueError, match="CameraIntrinsics"):
+        FixationDetector().set_intrinsics("not a camera")
+    with pytest.raises(ValueError, match="CameraIntrinsics"):
+        FixationDetector(intrinsics=WORLD.K)
+
+
+def test_weighted_method_reports_the_angle_once_it_has_intrinsics():
+    rng = np.random.default_rng(8)
+    points = still(0.0, 1.2, (0.5, 0.5), rng, noise=0.004)
+    detector = FixationDetector()
+    assert math.isnan(run(detector, points)[-1].dispersion_deg)
+    detector.set_intrinsics(WORLD)
+    state = detector.update(GazePoint(1.2, (0.5, 0.5), 0.9))
+    assert state and 0.5 < state.dispersion_deg < 3.0
+
+
+def test_streaming_angle_equals_pdist_over_the_window():
+    # Up to ~600 samples per window (past the ray buffer's first capacity), a camera change midway.
+    rng = np.random.default_rng(9)
+    n = 3000
+    t = np.cumsum(rng.uniform(0.001, 0.004, n))
+    pos = np.clip(0.5 + np.cumsum(rng.normal(0, 0.003, (n, 2)), axis=0), 0.05, 0.95)
+    conf = rng.uniform(0.0, 1.0, n)
+    other = CameraIntrinsics(640, 480, np.array([[600.0, 0, 320.0], [0, 600.0, 240.0], [0, 0, 1]]), np.zeros(5))
+    d = FixationDetector(FixationParams(method="angular"), intrinsics=WORLD)
+    for k in range(n):
+        if k == n // 2:
+            d.set_intrinsics(other)
+        state = d.update(GazePoint(float(t[k]), (float(pos[k, 0]), float(pos[k, 1])), float(conf[k])))
+        if k % 89:
+            continue
+        first = max(0, int(np.searchsorted(t, t[k] - 1.0, side="right")) - 1)
+        sel = slice(first, k + 1)
+        keep = conf[sel] >= 0.6
+        rays = rays_from_norm_pos(pos[sel][keep], WORLD if k < n // 2 else other)
+        oracle = np.degrees(np.arccos(np.clip(1.0 - pdist(rays, "cosine"), -1, 1))).max() if keep.sum() > 1 else 0.0
+        assert state.dispersion_deg == pytest.approx(oracle, abs=1e-5)
 
 
 def test_clock_reset_and_bad_input():

@@ -218,7 +218,8 @@ class EyeEventDetector:
     profile : BlinkProfile
         All parameters (shade, blink timing, fixation, gate); the thesis defaults unless a user profile is loaded.
     world_intrinsics : CameraIntrinsics, optional
-        For the angular fixation variant.
+        For the angular fixation variant (and ``FixationState.dispersion_deg``); a host that learns them later
+        hands them over with :meth:`set_world_intrinsics`.
     tracker_id : str
         Copied into every ``EyeStatus``.
     unix_minus_pupil_s : float
@@ -245,6 +246,10 @@ class EyeEventDetector:
     def fixation_state(self) -> FixationState | None:
         """The fixation detector's state after the latest gaze sample."""
         return self._fixation_state
+
+    def set_world_intrinsics(self, intrinsics: CameraIntrinsics) -> None:
+        """The world camera's intrinsics from now on (the first world frame's, or a new camera's)."""
+        self.fixation.set_intrinsics(intrinsics)
 
     def add_openness(self, sample: OpennessSample) -> tuple[list[BlinkEvent], list[CommandDecision]]:
         """Feed one eye-openness sample; returns the blink events and any decisions they settled."""

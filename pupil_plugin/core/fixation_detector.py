@@ -6,7 +6,8 @@ same N samples, likewise ``σ_v``, and ``dispersion = sqrt(σ_u² + σ_v²)`` (E
 
 The angular variant follows Pupil's own online detector (``fixation_detector.py``): ``norm_pos`` (origin bottom-left)
 → pixel → viewing ray through the world camera's intrinsics (distortion removed) → the largest angle between any two
-rays of the window, in degrees.
+rays of the window, in degrees. The intrinsics can come after the detector is built (a host learns them with its
+first world frame): until then the angular method reports "not fixating" with that reason.
 
 Samples below ``min_confidence`` are left out of both (as Pupil does at 0.6): during a blink the 2D position is
 garbage at a confidence that is low but not zero, and weighting alone lets it through. The window must hold at
@@ -171,6 +172,50 @@ class FixationState:
         return self.is_fixating
 
 
+class _RayWindow:
+    """Unit rays of the window's confident samples, oldest first, each with the smallest cosine to any later ray.
+
+    A pair leaves the window when its older ray does, so the window's largest pairwise angle is the smallest of
+    these cosines: a new ray costs one (N, 3) @ (3,) product instead of re-forming all N² pairs.
+    """
+
+    def __init__(self):
+        self._rays = np.empty((256, 3))
+        self._min_cos = np.empty(256)
+        self._start = self._end = 0
+
+    def __len__(self) -> int:
+        return self._end - self._start
+
+    def clear(self) -> None:
+        self._start = self._end = 0
+
+    def append(self, ray: np.ndarray) -> None:
+        if self._end == len(self._rays):
+            self._make_room()
+        live = slice(self._start, self._end)
+        np.minimum(self._min_cos[live], self._rays[live] @ ray, out=self._min_cos[live])
+        self._rays[self._end] = ray
+        self._min_cos[self._end] = 1.0
+        self._end += 1
+
+    def popleft(self) -> None:
+        self._start += 1
+
+    def max_angle_deg(self) -> float:
+        if len(self) < 2:
+            return 0.0
+        min_cos = float(self._min_cos[self._start:self._end].min())
+        return math.degrees(math.acos(min(1.0, max(-1.0, min_cos))))
+
+    def _make_room(self) -> None:
+        n = len(self)
+        capacity = len(self._rays) * (2 if 2 * n > len(self._rays) else 1)
+        rays, min_cos = np.empty((capacity, 3)), np.empty(capacity)
+        rays[:n], min_cos[:n] = self._rays[self._start:self._end], self._min_cos[self._start:self._end]
+        self._rays, self._min_cos, self._start, self._end = rays, min_cos, 0, n
+
+
 class FixationDetector:
     """Streaming fixation over the last ``minimum_fixation_duration_s``: ``update(GazePoint) -> FixationState``.
 
@@ -181,24 +226,40 @@ class FixationDetector:
     ----------
     params : FixationParams
     intrinsics : CameraIntrinsics, optional
-        World camera intrinsics, for the angular dispersion (required when ``params.method == "angular"``; when
-        given, the O(N²) angle is computed on every update).
+        World camera intrinsics, for the angular dispersion; may also come later, through :meth:`set_intrinsics`.
+        The angular method is "not fixating" while there are none. When given, ``dispersion_deg`` is reported
+        whichever method decides (O(N) per update: each sample's ray is computed once).
     """
 
     _RESUM_EVERY = 4096
 
     def __init__(self, params: FixationParams = FixationParams(), *, intrinsics: CameraIntrinsics | None = None):
-        if params.method == "angular" and intrinsics is None:
-            raise ValueError("the angular fixation method needs the world camera intrinsics")
         self.params = params
-        self.intrinsics = intrinsics
+        self.intrinsics: CameraIntrinsics | None = None
         self._window: deque[GazePoint] = deque()
+        self._rays = _RayWindow()
         self.reset()
+        if intrinsics is not None:
+            self.set_intrinsics(intrinsics)
 
     def reset(self) -> None:
         self._window.clear()
+        self._rays.clear()
         self._sums = np.zeros(6)  # Σc, Σc·u, Σc·v, Σc·u², Σc·v², count of confident samples
         self._updates = 0
+
+    def set_intrinsics(self, intrinsics: CameraIntrinsics) -> None:
+        """Use these world camera intrinsics from now on; the window's samples are re-projected through them."""
+        if not isinstance(intrinsics, CameraIntrinsics):
+            raise ValueError(f"intrinsics must be CameraIntrinsics, got {type(intrinsics).__name__}")
+        if intrinsics == self.intrinsics:
+            return
+        self.intrinsics = intrinsics
+        self._rays.clear()
+        confident = [g.norm_pos for g in self._window if g.confidence >= self.params.min_confidence]
+        if confident:
+            for ray in rays_from_norm_pos(confident, intrinsics):
+                self._rays.append(ray)
 
     def _terms(self, point: GazePoint) -> np.ndarray | None:
         if point.confidence < self.params.min_confidence:
@@ -220,12 +281,16 @@ class FixationDetector:
         terms = self._terms(point)
         if terms is not None:
             self._sums += terms
+            if self.intrinsics is not None:
+                self._rays.append(rays_from_norm_pos([point.norm_pos], self.intrinsics)[0])
         horizon = point.t_pupil_s - self.params.minimum_fixation_duration_s
         # Keep one sample at or before the horizon so that a full window can be told from a short one.
         while len(window) > 1 and window[1].t_pupil_s <= horizon:
             terms = self._terms(window.popleft())
             if terms is not None:
                 self._sums -= terms
+                if self.intrinsics is not None:
+                    self._rays.popleft()
         self._updates += 1
         if self._updates % self._RESUM_EVERY == 0:
             self._sums = sum((t for t in map(self._terms, window) if t is not None), np.zeros(6))
@@ -241,14 +306,14 @@ class FixationDetector:
         mean_u, mean_v = su / total, sv / total
         # Σc(u-ū)²/Σc = Σc·u²/Σc − ū² (Eq. 4.3); clipped at 0 against rounding.
         dispersion = math.sqrt(max(suu / total - mean_u * mean_u, 0.0) + max(svv / total - mean_v * mean_v, 0.0))
-        angle = math.nan
-        if self.intrinsics is not None:
-            points = np.array([g.norm_pos for g in self._window if g.confidence >= p.min_confidence])
-            angle = max_pairwise_angle_deg(rays_from_norm_pos(points, self.intrinsics))
+        angle = self._rays.max_angle_deg() if self.intrinsics is not None else math.nan
 
         def state(fixating: bool, reason: str = "") -> FixationState:
             return FixationState(t, fixating, dispersion, angle, (mean_u, mean_v), span, n, reason)
 
+        if p.method == "angular" and self.intrinsics is None:
+            return state(False, "no world camera intrinsics yet: the angular method measures the dispersion "
+                                "in degrees through them")
         if span < p.minimum_fixation_duration_s:
             return state(False, f"window of {span:.2f} s is shorter than {p.minimum_fixation_duration_s:.2f} s")
         if n < p.min_confident_fraction * len(self._window):

@@ -232,15 +232,16 @@ class Pipeline:
 
     def prepare(self, intrinsics: CameraIntrinsics) -> None:
         """Do now what the first frame from this camera would: build its localiser and the per-pixel viewing rays of
-        gaze ∩ depth (about 0.5 s at 1280×720 in all). A host that knows the camera before its first frame calls this
-        off the frame loop (the replay: while its decoding process starts); otherwise the first frame pays.
+        gaze ∩ depth (about 0.5 s at 1280×720 in all), and hand the fixation detector the intrinsics. A host that
+        knows the camera before its first frame calls this off the frame loop (the replay: while its decoding
+        process starts); otherwise the first frame pays, and gaze before it has no angular dispersion.
 
         Raises
         ------
         ValueError
             ``intrinsics`` is not a camera model the localiser can use (a frame with it would be refused).
         """
-        self._localizer_for(intrinsics)
+        self._use_camera(intrinsics)
         prepare_camera(intrinsics)
 
     def reset(self, reason: str = "reset") -> None:
@@ -289,15 +290,17 @@ class Pipeline:
     def _unix_ns(self, t_pupil_s: float) -> int:
         return max(0, round((t_pupil_s + self.unix_minus_pupil_s) * 1e9))
 
-    def _localizer_for(self, intrinsics: CameraIntrinsics) -> HeadsetLocalizer:
+    def _use_camera(self, intrinsics: CameraIntrinsics) -> HeadsetLocalizer:
+        """The localiser for this camera; the fixation detector gets its intrinsics (the angular method needs them)."""
         if self._localizer is None or self._localizer.intrinsics != intrinsics:
             self._localizer = HeadsetLocalizer(self.config.workspace, intrinsics, self.config.localizer)
+            self.eye_events.set_world_intrinsics(intrinsics)
         return self._localizer
 
     def _on_world(self, frame: WorldFrame) -> None:
         t = float(frame.t_pupil_s)
         try:
-            localizer = self._localizer_for(frame.intrinsics)
+            localizer = self._use_camera(frame.intrinsics)
         except ValueError as exc:
             self._invalid(f"world frame: {exc}")
             return

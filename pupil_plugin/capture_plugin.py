@@ -64,6 +64,9 @@ _MAX_IPC_MESSAGES = 2000  # per iteration: two eyes at 200 Hz leave a wide margi
 _MENU_PERIOD_S = 0.25
 _DUMMY_INTRINSICS_WARNING = ("the world camera has Pupil's dummy intrinsics (f = 1000 px): 3D gaze and goals will "
                              "be wrong; use the RealSense source or calibrate the camera")
+_R200_CORRECTION_ON_D400 = ("the depth correction is the thesis's R200 polynomial (Eq. 4.1), but the camera is {camera}: "
+                            "it pulls depth in by 1-8 cm; choose none or your own gaze-robot fit-depth under "
+                            "Parameters -> Depth correction")
 _CLOCK_CHANGE_S = 0.05  # Pupil time moved against Unix time by more than this: T / time sync changed the timebase
 _LINK_SETTINGS = {"enabled", "robot_id", "tracker_id", "zenoh_connect", "zenoh_config_path"}
 _PIPELINE_SETTINGS = {"mode", "workspace_path", "blink_profile_path", "intersection_shape", "radius_m",
@@ -423,6 +426,10 @@ class Gaze_Robot_Control(Plugin):
     def _intrinsics(self, size) -> CameraIntrinsics | str:
         model = getattr(getattr(self.g_pool, "capture", None), "intrinsics", None)
         self._camera_warning = _DUMMY_INTRINSICS_WARNING if getattr(model, "cam_type", "") == "dummy" else ""
+        camera = getattr(getattr(self.g_pool, "capture", None), "device_name", "")
+        if isinstance(camera, str) and camera.startswith("Intel RealSense D") \
+                and tuple(self.settings.depth_correction) == THESIS_DEPTH_COEFFICIENTS:
+            self._camera_warning = _R200_CORRECTION_ON_D400.format(camera=camera)
         cached_model, cached_size, cached = self._intrinsics_cache
         if cached_model is model and cached_size == size and cached is not None:
             return cached

@@ -487,6 +487,11 @@ class RealSense_Source(Base_Source):
     def online(self):
         return self._capture is not None and self._capture.streaming
 
+    @property
+    def device_name(self) -> str:
+        """The camera's name as librealsense reports it ("Intel RealSense D435"), "" before one streams."""
+        return self._capture.device_name if self.online else ""
+
     def get_init_dict(self):
         return {**super().get_init_dict(), "frame_size": list(self._frame_size), "frame_rate": self._frame_rate,
                 "serial": self.serial, "record_depth": self.record_depth}

@@ -450,6 +450,20 @@ def test_the_dummy_intrinsics_warning_stays_until_the_camera_changes(hosts, sess
     assert "dummy intrinsics" not in plugin.status_lines()["settings"]
 
 
+def test_a_d400_with_the_thesis_r200_correction_is_warned_about_until_it_is_changed(hosts, session):
+    world, _eye = hosts
+    world.g_pool.capture.device_name = "Intel RealSense D435"
+    plugin = world.add(Gaze_Robot_Control, dict(INLINE))
+    frame, depth = session.world_frame(0)
+    world.step(frame=frame, depth_frame=depth)
+    assert "R200 polynomial" in plugin.status_lines()["settings"]
+    assert "Intel RealSense D435" in plugin.status_lines()["settings"]
+    assert plugin.set_setting("depth_correction", (1.0, 0.0))  # none: the camera's own depth
+    frame, depth = session.world_frame(1)
+    world.step(frame=frame, depth_frame=depth)
+    assert "R200" not in plugin.status_lines()["settings"]
+
+
 def test_set_properties_without_the_detector_class_name_is_ignored_as_in_pupil(hosts, caplog):
     world, eye = hosts
     _plugin, detector = start(world, eye)

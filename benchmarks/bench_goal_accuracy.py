@@ -14,7 +14,11 @@ through the one pipeline as ``gaze-robot replay`` runs it, and scored against th
    recordings through the thesis's intersection (a fixed 4 cm cylinder, Eq. 5.1, and the PCA normal; the rest of
    the pipeline ours).
 2. **Marker selection** (§5.2 Figure 30): 14 table markers × 5 calibrations = 70 attempts, mode ``closest_marker``:
-   correct / wrong marker / none (with the refusal), thesis 74.3 %.
+   correct / wrong marker / none (with the refusal), thesis 74.3 %. The calibration bias sets how far the mean gaze
+   of one look lands from the marker (``--calibration-bias-deg``; Pupil's own reported accuracy, thesis §2, is
+   0.84° mean). Each decision's stable gaze point is rebuilt from the replay's per-frame gaze points with the
+   pipeline's own stability window (checked against the pipeline's outcome), and the misses are scored again with
+   the product's selection rule on 25 cm boxes, a what-if that changes nothing in the product.
 3. **Pick-and-place** (§6.2): the box goal and marker #7's goal against the ground truth and against the thesis's
    (0.3, −0.35, 0.21) tool z (1, 0, 0) and (0, −0.6, 0.2) tool z (0, 0, −1).
 
@@ -26,11 +30,15 @@ aligned to colour, so the intersection gets the same depth samples at either col
 length, 423 px, is below the colour's at 848×480, 611 px); only marker detection sees fewer pixels, and the headset
 pose error it leads to is printed (sub-millimetre on the simulator). 1280×720 runs slower than real time here.
 
-Run: ``python -m benchmarks.bench_goal_accuracy [--quick] [--seeds N] [--size 848x480] [--keep DIR] [--white-gaze]``.
+Run: ``python -m benchmarks.bench_goal_accuracy [--quick] [--seeds N] [--size 848x480] [--keep DIR] [--white-gaze]
+[--calibration-bias-deg X] [--only intersection selection pick-and-place]``.
 Full: 5 seeds of each gaze-intersection location set, the 70 attempts, pick-and-place: about 12 min on the shared
 machine (``--keep DIR`` keeps the recordings and reuses them on the next run). ``--quick``: one seed per location set,
 the first calibration round (14 attempts), about 3 min (a cut scenario draws other gaze noise than the whole one, so
 its attempts are not the first 14 of the full run). ``--white-gaze``: 1° white gaze jitter only.
+``--calibration-bias-deg X``: marker selection's per-calibration bias (RMS angle; default the scenario's 0.5°);
+the same seed draws the same jitter, drift and bias directions, only the bias scales. ``--only``: run only the
+named sections (marker selection alone: about 4 min, under a minute with a kept recording).
 """
 
 from __future__ import annotations
@@ -45,7 +53,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pupil_plugin.replay import run_replay
+from pupil_plugin.core.marker_targets import select_target, target_boxes
+from pupil_plugin.core.stability_window import StabilityParams, StabilityWindow
+from pupil_plugin.replay import FrameTrack, run_replay
 from pupil_plugin.replay_config import ReplayConfig
 from pupil_plugin.report import GOAL_MATCH_WINDOW_S, goal_accuracy, headset_accuracy
 from pupil_plugin.simulator.ground_truth import read_ground_truth
@@ -70,6 +80,9 @@ THESIS_SELECTION_RATE = 52 / 70  # §5.2: 52 of 70 accepted, 74.3 %
 #: Issue 6's targets.
 TARGETS = {"position_m": 0.025, "normal_deg": 3.0, "selection_rate": 0.95, "goal_position_m": 0.01, "goal_deg": 2.0}
 _REFUSED_BY_GATE = "double blink not a command"
+#: The what-if box edge for the misses: the table markers are 35 × 30 cm apart, so 25 cm boxes still do not overlap.
+WHAT_IF_BOX_M = 0.25
+SECTIONS = ("intersection", "selection", "pick-and-place")
 
 
 def _angle_deg(a, b) -> float:
@@ -104,15 +117,29 @@ def white_gaze_noise(name: str) -> GazeNoise:
     return dataclasses.replace(default_gaze_noise(name), jitter_deg=1.0, drift_deg=0.0, calibration_bias_deg=0.0)
 
 
+def gaze_noise_for(name: str, *, white_gaze: bool = False, calibration_bias_deg: float | None = None) -> GazeNoise:
+    """The scenario's gaze noise: its default, white jitter only, or its default with another calibration bias."""
+    if white_gaze:
+        return white_gaze_noise(name)
+    noise = default_gaze_noise(name)
+    if calibration_bias_deg is None:
+        return noise
+    return dataclasses.replace(noise, calibration_bias_deg=float(calibration_bias_deg))
+
+
 def simulate(folder: Path, name: str, seed: int, *, size: tuple[int, int], duration_s: float | None = None,
-             scene_path: Path | None = None, tag: str = "", white_gaze: bool = False) -> Path:
+             scene_path: Path | None = None, tag: str = "", white_gaze: bool = False,
+             calibration_bias_deg: float | None = None) -> Path:
     """Simulate a scenario into ``folder`` (reused if that recording is already there)."""
+    noise = gaze_noise_for(name, white_gaze=white_gaze, calibration_bias_deg=calibration_bias_deg)
+    bias = noise.calibration_bias_deg
+    bias_tag = "" if white_gaze or bias == default_gaze_noise(name).calibration_bias_deg else f"-bias{bias:g}"
     rec = folder / (f"{name}{tag}-seed{seed}-{size[0]}x{size[1]}" + (f"-{duration_s:g}s" if duration_s else "")
-                    + ("-white" if white_gaze else ""))
+                    + ("-white" if white_gaze else "") + bias_tag)
     if (rec / "ground_truth.msgpack").is_file():
         return rec
     scenario = build_scenario(name, seed=seed, world_size=size, duration_s=duration_s, scene_path=scene_path,
-                              gaze_noise=white_gaze_noise(name) if white_gaze else None)
+                              gaze_noise=noise)
     started = time.perf_counter()
     record_scenario(scenario, rec)
     print(f"  simulated {rec.name} ({scenario.duration_s:.0f} s) in {time.perf_counter() - started:.0f} s", flush=True)
@@ -228,10 +255,38 @@ def summarise_locations(rows: list[dict]) -> list[dict]:
     return summary
 
 
-def score_marker_selection(result, truth: dict, config: ReplayConfig) -> dict:
+def stable_point_at(frames: FrameTrack, t_pupil_s: float, params: StabilityParams):
+    """The stability window's estimate at ``t_pupil_s``, rebuilt from the replay's per-frame gaze points.
+
+    The pipeline stamps each sample with its gaze ray's time, a few ms before the frame time kept here, so a sample
+    at either end of the window may differ; :func:`score_marker_selection` counts how often the rebuilt point gives
+    the pipeline's own outcome.
+    """
+    window = StabilityWindow(params)
+    t = frames.t_pupil_s
+    use = (t >= t_pupil_s - params.window_s) & (t <= t_pupil_s) & np.all(np.isfinite(frames.gaze_point_world_m), 1)
+    for ti, point, normal in zip(t[use], frames.gaze_point_world_m[use], frames.gaze_normal_world[use]):
+        window.add(float(ti), point, normal)
+    return window.estimate(t_pupil_s)
+
+
+def _outcome_of(selection) -> str | None:
+    """The selected target id, or None when the point is in no box."""
+    return selection.target.target_id if selection else None
+
+
+def score_marker_selection(result, truth: dict, config: ReplayConfig, *, what_if_box_m: float = WHAT_IF_BOX_M) -> dict:
     """Correct / wrong / none per attempt; ``gaze_limited_in_box``: how many attempts the mean reported gaze of the
-    stability window put inside the right marker's box (what a perfect pipeline could select with this gaze)."""
+    stability window put inside the right marker's box (what a perfect pipeline could select with this gaze).
+
+    Each decision's stable gaze point is rebuilt (:func:`stable_point_at`) and put through the product's selection
+    rule twice: with the workspace's boxes (``rebuilt_agrees``: it gives the pipeline's own outcome) and with every
+    static box ``what_if_box_m`` wide (``correct_with_what_if_box``). Group boxes are left out: their poses are not in
+    the replay's output.
+    """
     boxes = {f"marker:{m.id}": m for m in config.pipeline.workspace.static_markers}
+    product_boxes = target_boxes(config.pipeline.workspace)
+    what_if_boxes = [dataclasses.replace(b, size_m=np.full(3, float(what_if_box_m))) for b in product_boxes]
     window = config.pipeline.stability.window_s
     attempts = []
     for command, outcome in zip(truth["commands"], command_outcomes(result, truth)):
@@ -245,16 +300,39 @@ def score_marker_selection(result, truth: dict, config: ReplayConfig) -> dict:
         floor = gaze_limited_point(truth, outcome["t_pupil_s"], window, fixation["target_world_m"],
                                    fixation["target_normal_world"])
         offset = floor - marker.center_world_m
-        attempts.append({"expected": expected, "verdict": verdict, "selected": outcome.get("target"),
-                         "reason": outcome.get("reason", "" if verdict != "none" else "no decision"),
-                         "gaze_limited_offset_m": offset.tolist(),
-                         "gaze_limited_in_box": bool(np.all(np.abs(offset) <= np.asarray(marker.box_size_m) / 2))})
+        attempt = {"expected": expected, "verdict": verdict, "selected": outcome.get("target"),
+                   "reason": outcome.get("reason", "" if verdict != "none" else "no decision"),
+                   "gaze_limited_offset_m": offset.tolist(),
+                   "gaze_limited_in_box": bool(np.all(np.abs(offset) <= np.asarray(marker.box_size_m) / 2)),
+                   "gaze_limited_in_what_if_box": bool(np.all(np.abs(offset) <= what_if_box_m / 2)),
+                   "stable_offset_m": None, "rebuilt_agrees": False, "correct_with_what_if_box": False}
+        # Only a goal or a box refusal was decided by the stable point's place; a refusal for another reason (no
+        # fixation, a stale pose) came before the box check, and "not stable" the rebuilt window has to repeat.
+        reason = outcome.get("reason", "")
+        by_point = outcome["outcome"] == "goal" or (outcome["outcome"] == "refused" and "no target box" in reason)
+        not_stable = outcome["outcome"] == "refused" and reason.startswith("gaze point not stable")
+        stable = stable_point_at(result.frames, outcome["t_pupil_s"], config.pipeline.stability) \
+            if by_point or not_stable else None
+        if stable:
+            product = _outcome_of(select_target(stable.point_m, product_boxes))
+            attempt.update(stable_offset_m=(stable.point_m - marker.center_world_m).tolist(),
+                           rebuilt_agrees=bool(by_point and product == outcome.get("target")),
+                           correct_with_what_if_box=bool(by_point and _outcome_of(
+                               select_target(stable.point_m, what_if_boxes)) == expected))
+        elif not_stable:
+            attempt["rebuilt_agrees"] = True  # the rebuilt window is not stable either
+        attempts.append(attempt)
     counts = {k: sum(a["verdict"] == k for a in attempts) for k in ("correct", "wrong", "none")}
     rate = counts["correct"] / len(attempts) if attempts else math.nan
+    misses = [a for a in attempts if a["verdict"] != "correct"]
     return {"attempts": len(attempts), **counts, "rate": rate, "thesis_rate": THESIS_SELECTION_RATE,
             "gaze_limited_in_box": sum(a["gaze_limited_in_box"] for a in attempts),
             "meets_target": bool(rate >= TARGETS["selection_rate"] and counts["wrong"] == 0),
-            "misses": [a for a in attempts if a["verdict"] != "correct"]}
+            "rebuilt_agrees": sum(a["rebuilt_agrees"] for a in attempts),
+            "what_if_box_m": float(what_if_box_m),
+            "misses_correct_with_what_if_box": sum(a["correct_with_what_if_box"] for a in misses),
+            "misses_gaze_limited_in_what_if_box": sum(a["gaze_limited_in_what_if_box"] for a in misses),
+            "misses": misses}
 
 
 def score_pick_and_place(result, truth: dict) -> list[dict]:
@@ -321,15 +399,30 @@ def _size(text: str) -> tuple[int, int]:
     return int(match.group(1)), int(match.group(2))
 
 
-def run(folder: Path, *, seeds: int, size: tuple[int, int], marker_rounds: int | None, white_gaze: bool) -> dict:
+def _bias_deg(value: str) -> float:
+    try:
+        bias = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"calibration bias must be a number of degrees, got {value!r}") from None
+    if not (math.isfinite(bias) and bias >= 0):
+        raise argparse.ArgumentTypeError(f"calibration bias must be a finite angle >= 0 degrees, got {value!r}")
+    return bias
+
+
+def run(folder: Path, *, seeds: int, size: tuple[int, int], marker_rounds: int | None, white_gaze: bool,
+        calibration_bias_deg: float | None = None, sections: tuple[str, ...] = SECTIONS) -> dict:
+    started = time.perf_counter()
     gaze_config, thesis_config = ReplayConfig.defaults(mode="gaze_intersection"), thesis_method_config()
     headset = []
-    out: dict = {"size": list(size), "seeds": seeds, "targets": TARGETS, "white_gaze": white_gaze}
+    bias = gaze_noise_for("marker-selection", white_gaze=white_gaze,
+                          calibration_bias_deg=calibration_bias_deg).calibration_bias_deg
+    out: dict = {"size": list(size), "seeds": seeds, "targets": TARGETS, "white_gaze": white_gaze,
+                 "calibration_bias_deg": bias, "sections": [s for s in SECTIONS if s in sections]}
 
-    scene_5_1 = section_5_1_scene(folder)
-    for key, title, scene, tag in (("gaze_intersection_6_1", "§6.1 locations (the scenario's)", None, ""),
-                                   ("gaze_intersection_5_1", "§5.1 locations (Table 7's; #3 the back wall)",
-                                    scene_5_1, "-5.1")):
+    location_sets = (("gaze_intersection_6_1", "§6.1 locations (the scenario's)", None, ""),
+                     ("gaze_intersection_5_1", "§5.1 locations (Table 7's; #3 the back wall)", "5.1", "-5.1"))
+    for key, title, scene, tag in location_sets if "intersection" in sections else ():
+        scene = section_5_1_scene(folder) if scene == "5.1" else None
         print(f"gaze intersection, {title}:", flush=True)
         rows, thesis_rows, detection = [], [], []
         for seed in range(seeds):
@@ -343,20 +436,25 @@ def run(folder: Path, *, seeds: int, size: tuple[int, int], marker_rounds: int |
         out[key] = {"title": title, "rows": rows, "locations": summarise_locations(rows),
                     "detection": _sum_counts(detection), "thesis_method": summarise_locations(thesis_rows)}
 
-    print("marker selection:", flush=True)
-    duration = None if marker_rounds is None else 2.25 + 4.0 * 14 * marker_rounds
-    rec = simulate(folder, "marker-selection", 0, size=size, duration_s=duration, white_gaze=white_gaze)
-    result, truth = replay(rec, ReplayConfig.defaults()), read_ground_truth(rec)
-    out["marker_selection"] = {**score_marker_selection(result, truth, ReplayConfig.defaults()),
-                               "detection": detection_counts(result, truth)}
-    headset.append(headset_accuracy(result, truth)["position_error_mm"]["median"])
+    if "selection" in sections:
+        print("marker selection:", flush=True)
+        duration = None if marker_rounds is None else 2.25 + 4.0 * 14 * marker_rounds
+        rec = simulate(folder, "marker-selection", 0, size=size, duration_s=duration, white_gaze=white_gaze,
+                       calibration_bias_deg=calibration_bias_deg)
+        result, truth = replay(rec, ReplayConfig.defaults()), read_ground_truth(rec)
+        out["marker_selection"] = {**score_marker_selection(result, truth, ReplayConfig.defaults()),
+                                   "detection": detection_counts(result, truth)}
+        headset.append(headset_accuracy(result, truth)["position_error_mm"]["median"])
 
-    print("pick-and-place:", flush=True)
-    rec = simulate(folder, "pick-and-place", 0, size=size, white_gaze=white_gaze)
-    result, truth = replay(rec, ReplayConfig.defaults()), read_ground_truth(rec)
-    out["pick_and_place"] = {"goals": score_pick_and_place(result, truth), "detection": detection_counts(result, truth)}
-    headset.append(headset_accuracy(result, truth)["position_error_mm"]["median"])
+    if "pick-and-place" in sections:
+        print("pick-and-place:", flush=True)
+        rec = simulate(folder, "pick-and-place", 0, size=size, white_gaze=white_gaze)
+        result, truth = replay(rec, ReplayConfig.defaults()), read_ground_truth(rec)
+        out["pick_and_place"] = {"goals": score_pick_and_place(result, truth),
+                                 "detection": detection_counts(result, truth)}
+        headset.append(headset_accuracy(result, truth)["position_error_mm"]["median"])
     out["headset_position_error_mm_median"] = float(np.max(headset))
+    out["elapsed_s"] = time.perf_counter() - started
     return out
 
 
@@ -366,10 +464,12 @@ def _sum_counts(counts: list[dict]) -> dict:
 
 def report(out: dict) -> None:
     w, h = out["size"]
-    gaze = "gaze 1° white jitter only" if out["white_gaze"] else "gaze 1° jitter + 0.5° drift (+ 0.5° bias per round)"
+    gaze = "gaze 1° white jitter only" if out["white_gaze"] else \
+        f"gaze 1° jitter + 0.5° drift (+ {out['calibration_bias_deg']:g}° bias per marker-selection round)"
     print(f"\n=== goal accuracy on the simulator ({w}x{h} colour, thesis depth noise, {gaze}; "
-          f"headset pose error median ≤ {out['headset_position_error_mm_median']:.2f} mm) ===")
-    for key in ("gaze_intersection_6_1", "gaze_intersection_5_1"):
+          f"headset pose error median ≤ {out['headset_position_error_mm_median']:.2f} mm; "
+          f"{', '.join(out['sections'])} in {out['elapsed_s']:.0f} s) ===")
+    for key in ("gaze_intersection_6_1", "gaze_intersection_5_1") if "intersection" in out["sections"] else ():
         section = out[key]
         print_locations(f"gaze intersection, {section['title']}, {out['seeds']} seed(s); target: goal position "
                         f"median ≤ {TARGETS['position_m'] * 100:.1f} cm, tool z ≤ {TARGETS['normal_deg']:.0f}°",
@@ -377,7 +477,13 @@ def report(out: dict) -> None:
         print_locations("  … the same recordings through the thesis's intersection (fixed 4 cm cylinder, PCA normal), "
                         "the rest of the pipeline ours", section["thesis_method"])
         print_detection("commands", section["detection"])
-    m = out["marker_selection"]
+    if "selection" in out["sections"]:
+        report_marker_selection(out["marker_selection"])
+    if "pick-and-place" in out["sections"]:
+        report_pick_and_place(out["pick_and_place"])
+
+
+def report_marker_selection(m: dict) -> None:
     print(f"\nmarker selection, {m['attempts']} attempts: {m['correct']} correct ({m['rate']:.1%}), {m['wrong']} wrong "
           f"marker, {m['none']} none — thesis {m['thesis_rate']:.1%}; target ≥ {TARGETS['selection_rate']:.0%} and no "
           f"wrong marker: {'ok' if m['meets_target'] else 'MISSED'}")
@@ -385,17 +491,28 @@ def report(out: dict) -> None:
           f"{m['attempts']} attempts")
     for miss in m["misses"]:
         offset = ", ".join(f"{v * 100:.1f}" for v in miss["gaze_limited_offset_m"])
+        stable = "no stable point" if miss["stable_offset_m"] is None else \
+            "stable point (" + ", ".join(f"{v * 100:.1f}" for v in miss["stable_offset_m"]) + ") cm"
         print(f"  {miss['expected']}: {miss['verdict']} {miss['selected'] or ''} {miss['reason']}; mean reported gaze "
-              f"({offset}) cm from the marker, {'inside' if miss['gaze_limited_in_box'] else 'outside'} its box")
+              f"({offset}) cm from the marker, {'inside' if miss['gaze_limited_in_box'] else 'outside'} its box; "
+              f"{stable}{', correct' if miss['correct_with_what_if_box'] else ''} with the what-if box")
+    what_if = f"{m['what_if_box_m'] * 100:.0f} cm"
+    print(f"  with {what_if} boxes (what-if, same rule): {m['misses_correct_with_what_if_box']} of the {len(m['misses'])} "
+          f"misses would be correct by the rebuilt stable gaze point, {m['misses_gaze_limited_in_what_if_box']} by the "
+          f"window's mean reported gaze; the rebuilt point gives the pipeline's own outcome in {m['rebuilt_agrees']} "
+          f"of {m['attempts']} attempts")
     print_detection("commands", m["detection"])
+
+
+def report_pick_and_place(section: dict) -> None:
     print(f"\npick-and-place (target: within {TARGETS['goal_position_m'] * 100:.0f} cm and "
           f"{TARGETS['goal_deg']:.0f}°):")
-    for g in out["pick_and_place"]["goals"]:
+    for g in section["goals"]:
         print(f"  {g['expected']}: got {g['target']}, position {g['position_error_m'] * 1000:.1f} mm, tool z "
               f"{g['tool_z_error_deg']:.2f}° (whole orientation {g['orientation_error_deg']:.2f}°) from the ground "
               f"truth; from the thesis §6.2 goal {g['vs_thesis_position_m'] * 1000:.1f} mm, "
               f"{g['vs_thesis_tool_z_deg']:.2f}° — {'ok' if g['meets_target'] else 'MISSED'}")
-    print_detection("commands", out["pick_and_place"]["detection"])
+    print_detection("commands", section["detection"])
 
 
 def main(argv=None) -> dict:
@@ -407,9 +524,16 @@ def main(argv=None) -> dict:
     parser.add_argument("--keep", type=Path, metavar="DIR", help="keep the recordings here (and reuse them)")
     parser.add_argument("--white-gaze", action="store_true",
                         help="gaze noise 1° white jitter only (no drift, no calibration bias)")
+    parser.add_argument("--calibration-bias-deg", type=_bias_deg, metavar="X",
+                        help="marker selection's per-calibration gaze bias, RMS angle (default the scenario's 0.5°)")
+    parser.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), metavar="SECTION",
+                        help=f"run only these sections ({', '.join(SECTIONS)}; default all)")
     args = parser.parse_args(argv)
+    if args.white_gaze and args.calibration_bias_deg is not None:
+        parser.error("--white-gaze has no calibration bias; give --calibration-bias-deg without it")
     settings = dict(seeds=args.seeds or (1 if args.quick else 5), size=args.size,
-                    marker_rounds=1 if args.quick else None, white_gaze=args.white_gaze)
+                    marker_rounds=1 if args.quick else None, white_gaze=args.white_gaze,
+                    calibration_bias_deg=args.calibration_bias_deg, sections=tuple(args.only))
     if args.keep is not None:
         args.keep.mkdir(parents=True, exist_ok=True)
         out = run(args.keep, **settings)

@@ -12,8 +12,7 @@ through the one pipeline as ``gaze-robot replay`` runs it, and scored against th
    samples in the stability window meets the target's true surface. That last number is what a perfect pipeline
    would get from this gaze; the difference to it is the pipeline's own error. Baseline in the same run: the same
    recordings through the thesis's intersection (a fixed cylinder, Eq. 5.1, of 4 cm: the thesis gives no radius;
-   the PCA normal; the rest of
-   the pipeline ours).
+   the PCA normal; the rest of the pipeline ours).
 2. **Marker selection** (§5.2 Figure 30): 14 table markers × 5 calibrations = 70 attempts, mode ``closest_marker``:
    correct / wrong marker / none (with the refusal), thesis 74.3 %. The calibration bias sets how far the mean gaze
    of one look lands from the marker (``--calibration-bias-deg``; Pupil's own reported accuracy, thesis §2, is
@@ -475,7 +474,7 @@ def report(out: dict) -> None:
         print_locations(f"gaze intersection, {section['title']}, {out['seeds']} seed(s); target: goal position "
                         f"median ≤ {TARGETS['position_m'] * 100:.1f} cm, tool z ≤ {TARGETS['normal_deg']:.0f}°",
                         section["locations"])
-        print_locations("  … the same recordings through the thesis's intersection (fixed 4 cm cylinder, our radius; PCA normal), "
+        print_locations("  … the same recordings through the thesis's intersection (fixed 4 cm cylinder, PCA normal), "
                         "the rest of the pipeline ours", section["thesis_method"])
         print_detection("commands", section["detection"])
     if "selection" in out["sections"]:

@@ -2,6 +2,8 @@
 
 Run ``python -m benchmarks.bench_localization`` (speed and accuracy, a few minutes) or with ``--speed`` /
 ``--accuracy`` for one part; ``--frames N`` sets the sequence length (default 120 for speed, 100 for accuracy).
+``--method pnp`` (no depth stage) and ``--depth-grid N`` (depth samples per marker side) show what the speed part's
+step costs without the depth stage or with fewer samples.
 
 Speed (``measure_speed``): a simulated head sways in front of the thesis table at 2 m (other scenes: it turns
 between targets; a noisier image); for every frame, in the same loop, the baseline is one
@@ -37,6 +39,7 @@ from pupil_plugin.core import localization
 from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.horn import horn_absolute_orientation
 from pupil_plugin.core.localization import HeadsetLocalizer, LocalizerParams, MarkerMap
+from pupil_plugin.core.marker_depth import MarkerDepthParams
 from pupil_plugin.core.markers import make_aruco_detector
 from pupil_plugin.core.workspace import default_workspace_path, load_workspace
 from pupil_plugin.simulator.head_motion import LookAroundHead, SwayingHead, default_head_pose
@@ -284,15 +287,20 @@ def main(argv=None) -> dict:
     parser.add_argument("--accuracy", action="store_true", help="only the accuracy part")
     parser.add_argument("--frames", type=int, default=None, help="frames per sequence")
     parser.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads for both (default: OpenCV's)")
+    parser.add_argument("--method", choices=("fused", "horn", "pnp"), default="fused",
+                        help="the step's pose method for the speed part (pnp: no depth stage at all)")
+    parser.add_argument("--depth-grid", type=int, default=MarkerDepthParams().grid,
+                        help="depth samples per marker side for the speed part (default %(default)s)")
     args = parser.parse_args(argv)
     if args.threads is not None:
         cv2.setNumThreads(args.threads)
-    results = {"opencv": cv2.__version__}
+    results = {"opencv": cv2.__version__, "method": args.method, "depth_grid": args.depth_grid}
+    params = LocalizerParams(method=args.method, depth=MarkerDepthParams(grid=args.depth_grid))
     if not args.accuracy:
         speed = []
         for resolution, head, noise in (((1280, 720), "sway", 2.0), ((1920, 1080), "sway", 2.0),
                                         ((1920, 1080), "look-around", 2.0), ((1920, 1080), "sway", 6.0)):
-            row = measure_speed(resolution, args.frames or 120, head=head, image_noise_std=noise)
+            row = measure_speed(resolution, args.frames or 120, head=head, image_noise_std=noise, params=params)
             speed.append(row)
             print(f"{row['resolution']} {head}, image noise {noise:g}: ours median {row['ours']['median_ms']:.2f} ms "
                   f"p95 {row['ours']['p95_ms']:.2f} ms mean {row['ours_mean_ms']:.2f} ms | full-frame detectMarkers "

@@ -13,7 +13,7 @@ What Pupil gets each iteration with a new frame:
     ``timestamp`` (Pupil time, s), ``index`` (librealsense frame number), ``width``, ``height``, ``bgr`` = ``img``
     ((H, W, 3) uint8, distorted as delivered), ``gray`` ((H, W) uint8, computed on first use), ``yuv_buffer`` and
     ``jpeg_buffer`` = ``None`` (the Recorder encodes ``img``; ``jpeg_support`` is false).
-``events["depth_frame"]`` (:class:`DepthFrame`)
+``events["depth_frame"]`` (:class:`DepthFrame`; absent while the depth sensor drops frames: colour still comes)
     ``timestamp`` (the colour frame's), ``index``, ``depth_m`` ((H, W) float32 metres along the optical axis,
     aligned to the colour image, 0 = no depth), ``depth_units`` ((H, W) uint16 as the sensor measured),
     ``depth_unit_m`` (metres per unit, ``get_units()`` of the frame), ``intrinsics`` (the colour stream's
@@ -331,8 +331,10 @@ class _Capture:
                 continue
             aligned = align.process(frames)
             color, depth = aligned.get_color_frame(), aligned.get_depth_frame()
-            if not color or not depth:
+            if not color:
                 continue  # the syncer's first framesets may hold one stream only
+            # Colour without depth (the depth sensor dropped frames) still goes out: the world video and the gaze
+            # mapping go on, and the pipeline falls back to the image alone (PnP) until depth is back.
             last_frame_t = time.monotonic()
             if self.intrinsics is None or not self.streaming:
                 self.intrinsics, self.intrinsics_note = intrinsics_of(
@@ -340,18 +342,21 @@ class _Capture:
             t = self._mapper.pupil_s(color.get_timestamp(), _domain_name(color.get_frame_timestamp_domain()),
                                      arrival_pupil_s=arrival, unix_minus_pupil_s=unix_minus_pupil)
             bgr = np.array(np.asanyarray(color.get_data()), dtype=np.uint8, copy=True)
-            units = np.array(np.asanyarray(depth.get_data()), dtype=np.uint16, copy=True)
-            unit_m = float(depth.get_units())
-            if bgr.ndim != 3 or bgr.shape[:2] != units.shape:
-                raise RuntimeError(f"aligned depth {units.shape} does not match colour {bgr.shape}")
             index = int(color.get_frame_number())
-            depth_m = (units * unit_m).astype(np.float32)
-            self._latest = (ColorFrame(t, index, bgr),
-                            DepthFrame(t, index, depth_m, units, unit_m, self.intrinsics))
+            depth_frame = None
+            if depth:
+                units = np.array(np.asanyarray(depth.get_data()), dtype=np.uint16, copy=True)
+                unit_m = float(depth.get_units())
+                if bgr.ndim != 3 or bgr.shape[:2] != units.shape:
+                    raise RuntimeError(f"aligned depth {units.shape} does not match colour {bgr.shape}")
+                depth_frame = DepthFrame(t, index, (units * unit_m).astype(np.float32), units, unit_m,
+                                         self.intrinsics)
+            self._latest = (ColorFrame(t, index, bgr), depth_frame)
             if not self.streaming:
                 self.streaming = True
-                self._on_status(f"{self.device_name}: {bgr.shape[1]}x{bgr.shape[0]} colour, depth aligned "
-                                f"({unit_m * 1000:g} mm units)")
+                depth_note = "no depth yet" if depth_frame is None else \
+                    f"depth aligned ({depth_frame.depth_unit_m * 1000:g} mm units)"
+                self._on_status(f"{self.device_name}: {bgr.shape[1]}x{bgr.shape[0]} colour, {depth_note}")
             self._new.set()
 
 
@@ -519,8 +524,10 @@ class RealSense_Source(Base_Source):
                                                   [intrinsics.D.tolist()])
             self._given_intrinsics = intrinsics
         events["frame"] = color
-        events["depth_frame"] = depth
         self._recent_frame = color
+        if depth is None:
+            return
+        events["depth_frame"] = depth
         if self._recorder is not None:
             self._recorder.add(depth)
 

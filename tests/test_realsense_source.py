@@ -45,6 +45,7 @@ class SoftwareStream:
 
     session = None
     fail = threading.Event()  # set: the next wait raises, as librealsense does when the camera is unplugged
+    drop_depth = threading.Event()  # set: the depth sensor delivers nothing, colour goes on
     frames_sent = 0
 
     def __init__(self, *, serial="", frame_size=(848, 480), frame_rate=30):
@@ -88,6 +89,8 @@ class SoftwareStream:
         self.n += 1
         for sensor, profile, key, bpp in ((self.depth_sensor, self.depth_profile, "depth", 2),
                                           (self.color_sensor, self.color_profile, "color", 3)):
+            if key == "depth" and type(self).drop_depth.is_set():
+                continue
             f = rs.software_video_frame()
             f.pixels, f.bpp, f.stride = self.pixels[key], bpp, self.size[0] * bpp
             f.timestamp, f.domain, f.frame_number = self.n * 1000.0 / 30, rs.timestamp_domain.hardware_clock, self.n
@@ -110,33 +113,34 @@ class Simulated_RealSense_Source(RealSense_Source):
 def host(tmp_path, session):
     SoftwareStream.session = session
     SoftwareStream.fail.clear()
+    SoftwareStream.drop_depth.clear()
     h = CaptureHost(tmp_path)
     h.register(Simulated_RealSense_Source)
     yield h
     h.close()
 
 
-def frames(host, n, timeout_s=20):
+def frames_and_depth(host, n, timeout_s=20, *, with_depth=False):
+    """The next ``n`` colour frames with their depth frame (None where the source delivered none), or with
+    ``with_depth`` the next ``n`` that came with depth."""
     got = []
-
-    def step():
-        out_events = {}
-        host.step()  # the source adds events["frame"] itself
-        return out_events
-
     source = host.g_pool.capture
     original = source.recent_events
 
     def spy(events):
         original(events)
-        if "frame" in events:
-            got.append((events["frame"], events["depth_frame"]))
+        if "frame" in events and (not with_depth or "depth_frame" in events):
+            got.append((events["frame"], events.get("depth_frame")))
     source.recent_events = spy
     try:
-        assert wait_until(lambda: len(got) >= n, timeout_s, step=step), source.status
+        assert wait_until(lambda: len(got) >= n, timeout_s, step=host.step), source.status
     finally:
         source.recent_events = original
     return got
+
+
+def frames(host, n, timeout_s=20):
+    return frames_and_depth(host, n, timeout_s, with_depth=True)
 
 
 def test_frames_depth_and_intrinsics_reach_pupil(host, session):
@@ -199,6 +203,21 @@ def test_unplugging_is_shown_and_frames_come_back(host):
     SoftwareStream.fail.clear()
     frames(host, 2, timeout_s=30)
     assert source.online
+
+
+def test_colour_goes_on_while_depth_drops_out_and_depth_comes_back(host):
+    source = host.add(Simulated_RealSense_Source)
+    # The syncer's first framesets may hold colour alone: those now reach Pupil too.
+    assert wait_until(lambda: frames_and_depth(host, 1)[-1][1] is not None, 20), "no depth at all"
+    SoftwareStream.drop_depth.set()
+    try:
+        got = frames_and_depth(host, 6)
+    finally:
+        SoftwareStream.drop_depth.clear()
+    assert any(depth is None for _frame, depth in got[2:])  # colour without depth reached Pupil
+    assert all(frame.bgr.shape[2] == 3 for frame, _depth in got)
+    assert source.online
+    assert wait_until(lambda: frames_and_depth(host, 1)[-1][1] is not None, 20), "depth did not come back"
 
 
 def test_no_camera_keeps_capture_running_with_a_message(tmp_path):

@@ -34,8 +34,8 @@ moves by more than ``_TIMEBASE_STEP_S``: the mapping starts afresh and the next 
 Pupil's own UVC source does (Time_Sync's sub-millisecond slews are no restart: the hardware window lags them by at
 most their sum). A wrap or restart of the camera's clock (device time lower than the previous frame's) starts the
 hardware window afresh. Stamps strictly increase (Capture's Recorder stops on anything else) except where Pupil
-time itself went back: a stamp up to one frame interval behind the previous one is jitter and becomes the
-previous + 1 µs; further behind, it is a new time and is kept.
+time itself went back (the mapping restarts then): within one time base a stamp behind the previous one (jitter, or
+the latency estimate dropping as the hardware window learns its floor) becomes the previous + 1 µs.
 
 **Depth recording.** Between ``recording.started`` and ``recording.stopped`` the depth frames go into the
 recording folder in the project's lossless format (``depth.pldata`` + ``depth_timestamps.npy``,
@@ -138,13 +138,10 @@ class TimestampMapper:
     ----------
     window : int
         Frames over which the hardware clock's offset is the smallest (arrival − device time).
-    frame_interval_s : float
-        A stamp at most this far behind the previous one is jitter (moved just after it); further behind, a new time.
     """
 
-    def __init__(self, window: int = _HW_WINDOW, *, frame_interval_s: float = 1 / 30):
+    def __init__(self, window: int = _HW_WINDOW):
         self._candidates: deque[float] = deque(maxlen=window)
-        self._frame_interval_s = float(frame_interval_s)
         self.reset()
 
     def reset(self) -> None:
@@ -169,7 +166,10 @@ class TimestampMapper:
             t = device_s + min(self._candidates)
         if not math.isfinite(t):
             t = arrival_pupil_s
-        if self._last - self._frame_interval_s <= t <= self._last:
+        # Never backwards within one time base: Capture's Recorder stops a recording on a non-monotonic stamp. A
+        # set Pupil time has reset() the mapping above, so what is left is the latency estimate dropping (a new
+        # hardware window: start-up, a clock wrap) or jitter.
+        if t <= self._last:
             t = self._last + 1e-6
         self._last = t
         return t
@@ -267,14 +267,14 @@ def intrinsics_of(rs_intrinsics) -> tuple[CameraIntrinsics, str]:
 class _Capture:
     """The capture thread: opens the stream, aligns, stamps, keeps the newest frame pair; retries on errors."""
 
-    def __init__(self, stream_factory, get_timestamp, on_status, *, frame_rate: int = 30):
+    def __init__(self, stream_factory, get_timestamp, on_status):
         self._factory = stream_factory
         self._get_timestamp = get_timestamp
         self._on_status = on_status
         self._latest = None
         self._new = threading.Event()
         self._stop = threading.Event()
-        self._mapper = TimestampMapper(frame_interval_s=1.0 / frame_rate)
+        self._mapper = TimestampMapper()
         self.intrinsics: CameraIntrinsics | None = None
         self.intrinsics_note = ""
         self.device_name = "RealSense"
@@ -441,8 +441,7 @@ class RealSense_Source(Base_Source):
         self._given_intrinsics = None
         self._capture = None
         try:
-            self._capture = _Capture(self._make_stream, g_pool.get_timestamp, self._set_status,
-                                     frame_rate=self._frame_rate)
+            self._capture = _Capture(self._make_stream, g_pool.get_timestamp, self._set_status)
         except Exception as exc:
             self._set_status(f"cannot start the capture thread: {exc}")
 

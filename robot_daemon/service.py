@@ -20,10 +20,11 @@ Refusal checks added to the envelope's (``robot_daemon.safety_envelope``):
 decode         the payload is not a valid message of that key's type (``DecodeError``'s text)
 not_ready      the arm is not connected, is faulted, or became ready in this very cycle (a sample
                that waited while the daemon could not act is never acted on later)
-busy           a goal the envelope accepted while the arm is moving, homing or still braking after a
-               stop: the envelope checks the straight path from a standing arm, and a moving arm
-               would bend away from it (stop first, or wait until it arrives); a gripper command
-               while it homes (the Jaco²'s MoveHome holds its command channel until home)
+busy           a goal the envelope accepted while the arm is moving, homing, or still moving after a
+               stop or an arrival ("reached" is 1 cm from the goal): the envelope checks the straight
+               path from a standing arm, and a moving arm would bend away from it (stop first, or
+               wait until it stands); a gripper command while it homes (the Jaco²'s MoveHome holds
+               its command channel until home)
 tracker_alive  the sending tracker has no liveliness token: no goal, home or gripper command
                without a live tracker (a stop is exempt)
 =============  ===================================================================================
@@ -345,12 +346,12 @@ class Controller:
         """Why the arm cannot take ``what`` (a goal or gripper command) now, or None."""
         if self._mode in (ArmMode.MOVING, ArmMode.HOMING):
             return "busy", f"{what}: the arm is {self._mode.value}; stop it first or wait until it arrives"
-        # Stopped (on request, after a stall, a lost tracker or a fault) is not standing yet while it brakes. An
-        # arm that arrived converges on a point within the arrival tolerance of the new path's start.
-        if self._mode is ArmMode.STOPPED:
-            speed = self._tool_speed_m_s()
-            if speed >= _STILL_SPEED_M_S:
-                return "busy", f"{what}: the arm is still moving ({speed:.3f} m/s) after it stopped"
+        # Stopped (on request, after a stall, a lost tracker or a fault) is not standing yet while it brakes, nor is
+        # an arm that reports arrival: "reached" means within 1 cm of the goal, and it may still be at full speed.
+        speed = self._tool_speed_m_s()
+        if speed >= _STILL_SPEED_M_S:
+            state = "arrived" if self._mode is ArmMode.IDLE else "stopped"
+            return "busy", f"{what}: the arm is still moving ({speed:.3f} m/s) after it {state}"
         return None
 
     def _tool_speed_m_s(self) -> float:

@@ -330,6 +330,19 @@ def test_a_goal_while_the_arm_still_brakes_after_a_stop_is_refused_busy():
     assert run(controller, clock, CycleInput(goal=goal(clock, 3))).refusals == () and len(arm.moves) == 2
 
 
+def test_a_goal_in_the_cycle_the_arm_reports_arrival_waits_until_it_stands():
+    # "Reached" is within 1 cm of the goal: the arm may still be at full speed, and a path from there bends.
+    controller, arm, clock = started(safety={"min_goal_interval_s": 0.0})
+    reachable = arm.arm.poll(clock.t_s).orientation_wxyz  # the home orientation: no joint limit on the way
+    run(controller, clock, CycleInput(goal=goal(clock, 1, orientation=reachable)))
+    until(controller, clock, lambda o: o.state.goal_reached)
+    out = run(controller, clock, CycleInput(goal=goal(clock, 2, (0.30, -0.10, 0.40), orientation=reachable)))
+    assert [r.check for r in out.refusals] == ["busy"] and "after it arrived" in out.refusals[0].reason
+    standing(controller, clock)
+    assert run(controller, clock, CycleInput(goal=goal(clock, 3, (0.30, -0.10, 0.40), orientation=reachable))
+               ).refusals == ()
+
+
 def test_while_homing_goals_and_gripper_commands_are_busy_but_a_stop_is_not():
     controller, arm, clock = started(safety={"min_command_interval_s": 0.0, "min_goal_interval_s": 0.0})
     run(controller, clock, CycleInput(goal=goal(clock, 1)))

@@ -50,9 +50,13 @@ def tracker(daemon):
 
 def settle(tracker, position) -> None:
     """Move to ``position`` and wait for the arrival."""
+    tracker.wait_standing()  # a goal is taken from a standing arm only
+    start = len(tracker.states)
     payload = tracker.send_goal(position, tracker.orientation)
     sequence = _sequence_of(payload)
-    tracker.wait_state(lambda s: s.goal_sequence == sequence and s.goal_reached and near(s.position_m, position))
+    tracker.wait_state(lambda s: s.goal_sequence == sequence and s.goal_reached and near(s.position_m, position),
+                       after=start)
+    tracker.wait_standing(after=start)  # "reached" is 1 cm out: the daemon takes the next goal once the arm stands
 
 
 def _sequence_of(payload: bytes) -> int:
@@ -68,6 +72,7 @@ def test_goals_are_executed_and_arrival_is_reported(tracker):
         assert moving.mode is ArmMode.MOVING and not moving.goal_reached
         arrived = tracker.wait_state(lambda s: s.goal_sequence == sequence and s.goal_reached, after=start)
         assert arrived.mode is ArmMode.IDLE and near(arrived.position_m, position)
+        tracker.wait_standing(after=start)
 
 
 @pytest.mark.parametrize("position, check", [
@@ -121,6 +126,7 @@ def test_commands_gripper_home_and_stop(tracker):
     tracker.wait_state(lambda s: s.mode is ArmMode.HOMING, after=start)
     home = tracker.wait_state(lambda s: s.mode is ArmMode.IDLE, after=start, timeout_s=30)
     assert near(home.position_m, HOME, 0.005)
+    tracker.wait_standing()
     payload = tracker.send_goal(FAR, tracker.orientation)
     start = len(tracker.states)
     tracker.wait_state(lambda s: s.goal_sequence == _sequence_of(payload) and s.mode is ArmMode.MOVING)

@@ -9,6 +9,7 @@ Everything started here is stopped by the caller's ``with`` block or fixture, an
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import socket
@@ -22,7 +23,7 @@ import zenoh
 
 from shared.codec import decode, encode
 from shared.keys import CHANNEL_BY_NAME, TrackerKeys
-from shared.messages import ArmCommand, ArmState, GoalPose, GoalRefusal
+from shared.messages import ArmCommand, ArmMode, ArmState, GoalPose, GoalRefusal
 from shared.transport import SessionOpenError, TransportConfig, open_session, publisher_options
 
 REPO = Path(__file__).resolve().parents[1]
@@ -199,6 +200,20 @@ class TrackerSession:
             return next((s for s in self.states[after:] if predicate(s)), None)
 
         return _wait_for(found, timeout_s, "an ArmState matching the condition")
+
+    def wait_standing(self, timeout_s: float = 10.0, *, after: int | None = None, still_for_s: float = 0.15) -> ArmState:
+        """The first state from index ``after`` (default: one arriving after this call) of an arm that has not
+        moved (0.5 mm) nor been moving or homing over the ``still_for_s`` before it: the daemon takes a goal only
+        from a standing arm."""
+        after = len(self.states) if after is None else after
+
+        def standing(state):
+            window = [s for s in self.states if state.t_unix_ns - still_for_s * 1e9 <= s.t_unix_ns <= state.t_unix_ns]
+            covered = any(s.t_unix_ns <= state.t_unix_ns - still_for_s * 1e9 for s in self.states)
+            return covered and all(s.mode not in (ArmMode.MOVING, ArmMode.HOMING) for s in window) and all(
+                math.dist(s.position_m, state.position_m) <= 0.0005 for s in window)
+
+        return self.wait_state(standing, timeout_s, after=after)
 
     def wait_refusals(self, count: int, timeout_s: float = 10.0) -> list[GoalRefusal]:
         def enough():

@@ -291,13 +291,25 @@ def test_timestamp_mapping_follows_the_device_clock_without_jitter():
                           unix_minus_pupil_s=1_700_000_000.0) == pytest.approx(0.5)
 
 
-def test_sub_frame_jitter_never_goes_backwards_but_a_larger_step_is_a_new_time():
-    mapper = TimestampMapper(frame_interval_s=1 / 30)
+def test_stamps_never_go_backwards_within_one_time_base():
+    # Capture's Recorder stops a recording on a non-monotonic stamp. Within one time base (Pupil time not set) a
+    # stamp behind the last is jitter or a dropping latency estimate, however far: it is set just after the last.
+    mapper = TimestampMapper()
     stamp = functools.partial(mapper.pupil_s, domain="global_time", arrival_pupil_s=0.0,
                               unix_minus_pupil_s=1_700_000_000.0)
     assert stamp(1_700_000_000_500.0) == pytest.approx(0.5)
-    assert stamp(1_700_000_000_490.0) == 0.5 + 1e-6  # 10 ms back: jitter, kept strictly increasing
-    assert stamp(1_700_000_000_400.0) == pytest.approx(0.4)  # 100 ms back (3 frames): not jitter
+    assert stamp(1_700_000_000_490.0) == 0.5 + 1e-6  # 10 ms back
+    assert stamp(1_700_000_000_400.0) == pytest.approx(0.5 + 2e-6, abs=1e-9)  # 100 ms back, the same time base
+    assert stamp(1_700_000_000_600.0) == pytest.approx(0.6)
+
+
+def test_hardware_clock_latency_drops_at_start_up_never_step_back():
+    # The latency floor is learnt over the window: a later frame can arrive faster than all before it.
+    mapper = TimestampMapper()
+    latencies = [0.090, 0.080, 0.004, 0.030, 0.003]  # s from capture to arrival: a drop of 76 ms, over 2 frames
+    stamps = [mapper.pupil_s(1000.0 * i / 30, "hardware_clock", arrival_pupil_s=10.0 + i / 30 + latency,
+                             unix_minus_pupil_s=1_700_000_000.0) for i, latency in enumerate(latencies)]
+    assert all(b > a for a, b in zip(stamps, stamps[1:]))
 
 
 UNIX_0 = 1_700_000_000.0

@@ -172,7 +172,7 @@ class Gaze_Robot_Player(Gaze_Robot_Control):
     def _feed_openness(self, t) -> None:
         if self._openness is None or self._runner is None or not isinstance(t, (int, float)):
             return
-        start = self._last_t if math.isfinite(self._last_t) else t - 0.5
+        start = self._last_t if math.isfinite(self._last_t) else t - PREROLL_S
         for datum in self._openness.between(start + 1e-9, t + 1e-9):  # (previous frame, this frame]
             sample = openness_from_datum(datum)
             if sample:

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +45,7 @@ from pupil_plugin.core.gaze_intersection import IntersectionParams
 from pupil_plugin.core.localization import LocalizerParams
 from pupil_plugin.core.pipeline import PipelineConfig
 from pupil_plugin.core.stability_window import StabilityParams
-from pupil_plugin.core.workspace import default_workspace_path, load_workspace
+from pupil_plugin.core.workspace import default_workspace_path, load_workspace, read_toml
 from shared.keys import RobotKeys, check_id
 from shared.messages import GoalMethod
 from shared.transport import TransportConfig
@@ -135,12 +134,7 @@ def load_replay_config(path) -> ReplayConfig:
         The file cannot be read.
     """
     path = Path(path)
-    with path.open("rb") as f:
-        try:
-            data = tomllib.load(f)
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not valid TOML: {exc}") from None
-    return replay_config_from_dict(data, source=str(path), base_dir=path.parent)
+    return replay_config_from_dict(read_toml(path), source=str(path), base_dir=path.parent)
 
 
 def replay_config_from_dict(data: Mapping, *, source: str = "<memory>", base_dir=None) -> ReplayConfig:
@@ -287,12 +281,11 @@ def _construct(cls, values: dict, source: str, section: str):
 
 def _read_toml(path: Path, source: str, key: str) -> Mapping:
     try:
-        with path.open("rb") as f:
-            return tomllib.load(f)
+        return read_toml(path)
     except OSError as exc:
         raise ValueError(f"{source}: {key}: cannot read {path}: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{source}: {key}: {path} is not valid TOML: {exc}") from None
+    except ValueError as exc:  # read_toml's syntax error, naming the file
+        raise ValueError(f"{source}: {key}: {exc}") from None
 
 
 def _depth_correction(data: Mapping, pipeline: Mapping, source: str, base: Path) -> DepthCorrection | None:

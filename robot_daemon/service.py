@@ -5,8 +5,8 @@ One thread does everything that touches the arm. Each cycle, at ``[robot] contro
 
 1. liveliness changes of the trackers (a lost tracker stops the arm in this cycle);
 2. poll the arm — or, after a fault, try to reconnect with backoff;
-3. the newest goal (``RingChannel(1)``: latest wins, nothing queues up), then every command that arrived, in
-   order (``FifoChannel``: a stop is never lost behind another command), each decoded strictly, gated (arm
+3. the newest goal (``RingChannel(1)``: latest wins, nothing queues up), then the commands that arrived, in
+   order (a ring of 64: a stop is not lost behind the commands that follow it, a flood drops its oldest), each decoded strictly, gated (arm
    ready, not busy for a goal, sending tracker alive) and checked by the safety envelope, then handed to the
    arm;
 4. publish refusals, the state (at ``state_rate_hz`` and whenever it changes), answer status queries.
@@ -461,9 +461,11 @@ class ZenohLink:
         self._entities = []
         try:
             self._goal = self._declare(session.declare_subscriber(keys.goal, zenoh.handlers.RingChannel(1)))
-            # FIFO: a stop must not be replaced by a command that arrives after it in the same cycle.
+            # A ring, not a FIFO: it keeps arrival order, so a stop is not replaced by a command that follows it in
+            # the same cycle, and a flood drops its oldest samples instead of blocking Zenoh's thread (a full FIFO
+            # holds everything behind it, a stop included, until the loop has drained it).
             self._command = self._declare(session.declare_subscriber(
-                keys.command, zenoh.handlers.FifoChannel(4 * MAX_COMMANDS_PER_CYCLE)))
+                keys.command, zenoh.handlers.RingChannel(4 * MAX_COMMANDS_PER_CYCLE)))
             # FIFO: every appearance and loss counts, and there are few. history=True reports trackers that
             # were alive before the daemon started.
             self._liveliness = self._declare(session.liveliness().declare_subscriber(

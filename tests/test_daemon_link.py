@@ -68,5 +68,5 @@ def test_a_burst_is_handed_over_a_bounded_number_per_cycle(link_and_publisher):
         publisher.put(encode(ArmCommand(sequence=sequence, t_unix_ns=now, kind=CommandKind.STOP, tracker_id="t1")))
     time.sleep(0.2)  # all delivered into the channel before the first take
     batches = _take_commands(link, total)
-    assert max(map(len, batches)) <= MAX_COMMANDS_PER_CYCLE
+    assert max(map(len, batches)) == MAX_COMMANDS_PER_CYCLE  # the cap was reached, and held
     assert [c.sequence for batch in batches for c in batch] == list(range(1, total + 1))

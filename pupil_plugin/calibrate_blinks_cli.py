@@ -110,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"  blink duration {p.blink.minimum_blink_duration_s * 1e3:.0f}–{p.blink.maximum_blink_duration_s * 1e3:.0f} "
           f"ms; double-blink wait {p.blink.minimum_double_blink_wait_s * 1e3:.0f}–"
           f"{p.blink.maximum_double_blink_wait_s * 1e3:.0f} ms")
+    print(f"  command gate {'on' if p.gate.enabled else 'OFF'}; each closure of a command at least "
+          f"{p.gate.min_closure_s * 1e3:.0f} ms")
     if fit.reason:
         print(f"  note: {fit.reason}")
     return EXIT_OK

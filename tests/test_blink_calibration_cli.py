@@ -60,6 +60,7 @@ def test_writes_a_profile_the_plugin_can_load(annotated, tmp_path, capsys):
     assert profile.blink.maximum_double_blink_wait_s > profile.blink.minimum_double_blink_wait_s
     printed = capsys.readouterr().out
     assert "single 4/4" in printed and "double 4/4" in printed and str(out) in printed
+    assert "command gate on" in printed and f"at least {profile.gate.min_closure_s * 1e3:.0f} ms" in printed
 
 
 def test_cues_from_notifications(tmp_path):

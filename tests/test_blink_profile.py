@@ -39,7 +39,11 @@ def test_missing_sections_and_fields_take_the_thesis_defaults():
     ({"blink": {"maximum_blink_duration": 0.3}}, "unknown keys in section 'blink'"),
     ({"openness": {"shade_threshold": -1}}, "section 'openness'"), ({"gate": []}, "must be an object"),
     ({"user": 5}, "'user'"), ({"blink": {"minimum_blink_duration_s": 0.5}}, "minimum_blink_duration_s"),
-    ([1, 2], "JSON object"), ({"version": True}, "version")])
+    ([1, 2], "JSON object"), ({"version": True}, "version"),
+    # A profile may not switch the command gate off, nor let blinks seconds apart make a double blink.
+    ({"gate": {"enabled": False}}, "enabled must be true"),
+    ({"blink": {"maximum_double_blink_wait_s": 1000.0}}, "maximum_double_blink_wait_s must be <= 1.5"),
+    ({"blink": {"maximum_blink_duration_s": 10.0}}, "maximum_blink_duration_s must be <= 1.5")])
 def test_bad_profiles_name_what_is_wrong(data, word):
     with pytest.raises(ProfileError, match=word):
         profile_from_dict(data)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -16,7 +17,7 @@ from pupil_plugin.core.eye_events import (EyeEventDetector, GazeSample, InvalidD
                                           gaze_sample_from_pupil, pupil_sample_from_pupil)
 from pupil_plugin.core.fixation_detector import FixationParams, GazePoint
 from pupil_plugin.core.pupil_blink_baseline import PupilConfidence
-from test_eye_synthetic import GazeTrack, deliberate_double_blink, gaze_samples, openness_stream
+from test_eye_synthetic import BlinkSpec, GazeTrack, deliberate_double_blink, gaze_samples, openness_stream
 
 MONO = {"topic": "gaze.3d.0.", "timestamp": 12.5, "confidence": 0.93, "norm_pos": [0.4, 0.6],
         "eye_center_3d": [20.0, 15.0, -20.0], "gaze_normal_3d": [0.0, 0.6, 0.8],
@@ -152,6 +153,38 @@ def test_reset_refuses_pending_double_blinks():
     d.gate.add_blink_events([DoubleBlink(Blink(1.0, 1.1), Blink(1.3, 1.4))], 1.4)
     refused = d.reset(1.5, "recording changed")
     assert len(refused) == 1 and not refused[0] and refused[0].reason == "recording changed"
+
+
+def _triple_blink_stream(rng):
+    """Fixating one target; a commanded double blink at 1.5 s and a third closure right after it."""
+    pair = deliberate_double_blink(1.5, rng)
+    third = BlinkSpec(pair[1].end_s + 0.15, 0.08, 0.1, 0.1)
+    times = np.arange(0.0, third.end_s + 1.5, 1 / 120)
+    track = GazeTrack(np.array([0.0]), np.array([[0.5, 0.5]]))
+    blinks = [*pair, third]
+    return openness_stream(times, blinks, rng), gaze_samples(times, track, blinks, rng), third
+
+
+def test_a_triple_blink_is_no_command_even_when_the_third_closure_falls_in_a_data_gap():
+    rng = np.random.default_rng(8)
+    openness, gazes, third = _triple_blink_stream(rng)
+    seen = EyeEventDetector().update(openness, gazes)
+    assert seen.commands == ()  # the third closure seen: not a command
+    # The eye stream drops out over the third closure (the eye process stalled), gaze goes on: still no command.
+    gap = [s for s in openness if not third.start_s - 0.05 <= s.t_pupil_s <= third.end_s + 0.2]
+    out = EyeEventDetector().update(gap, gazes)
+    assert out.commands == () and any("reset" in d.reason for d in out.decisions)
+
+
+def test_commands_work_again_after_pupil_time_is_set_back():
+    rng = np.random.default_rng(3)
+    openness, gazes, _ = _command_stream(rng, n=1)
+    detector = EyeEventDetector()
+    first = detector.update([dataclasses.replace(s, t_pupil_s=s.t_pupil_s + 1000.0) for s in openness],
+                            [dataclasses.replace(g, t_pupil_s=g.t_pupil_s + 1000.0) for g in gazes])
+    assert len(first.commands) == 1
+    again = detector.update(openness, gazes)  # the same detector, Pupil time now 1000 s earlier
+    assert len(again.commands) == 1 and again.commands[0].t_pupil_s < 100
 
 
 def test_add_gaze_rejects_wrong_types():

@@ -42,6 +42,10 @@ __all__ = [
 ]
 
 
+#: Upper bound of every blink duration and double-blink wait (s): Table 6's are 0.35 and 0.5 s.
+MAX_BLINK_TIMING_S = 1.5
+
+
 @dataclass(frozen=True)
 class BlinkParams:
     """Timing windows in seconds; defaults are the thesis's Table 6."""
@@ -53,9 +57,10 @@ class BlinkParams:
     max_sample_gap_s: float = 0.1
 
     def __post_init__(self):
+        # Bounded above: a profile with a 1000 s wait would make any two blinks a command.
         for name in ("minimum_blink_duration_s", "maximum_blink_duration_s", "minimum_double_blink_wait_s",
                      "maximum_double_blink_wait_s"):
-            check_param(self, name, low=0.0)
+            check_param(self, name, low=0.0, high=MAX_BLINK_TIMING_S)
         check_param(self, "max_sample_gap_s", low=0.0, low_open=True)
         if self.minimum_blink_duration_s >= self.maximum_blink_duration_s:
             raise ValueError(f"minimum_blink_duration_s ({self.minimum_blink_duration_s}) must be < "
@@ -177,8 +182,9 @@ class BlinkDetector:
         events: list[BlinkEvent] = []
         if self._closed:
             events.append(RejectedClosure(self._onset_s, t, reason))
-        if self._closed or self._pending is not None:
-            events.append(DetectorReset(t, reason))
+        # Always, even with nothing closed or pending here: a double blink already handed on must not be decided
+        # over data nobody saw (a third closure in the gap would make it a triple blink).
+        events.append(DetectorReset(t, reason))
         self._closed = False
         self._pending = None
         return events

@@ -104,6 +104,9 @@ def profile_from_dict(data: Mapping) -> BlinkProfile:
         unknown = set(section) - allowed
         if unknown:
             raise ProfileError(f"unknown keys in section {name!r}: {sorted(unknown)} (allowed: {sorted(allowed)})")
+        if name == "gate" and section.get("enabled", True) is not True:
+            raise ProfileError("section 'gate': enabled must be true in a profile: without the gate two natural "
+                               "blinks move the arm (GateParams(enabled=False) is for benchmarks)")
         try:
             kwargs[name] = cls(**section)
         except (TypeError, ValueError) as exc:

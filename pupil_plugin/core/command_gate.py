@@ -159,6 +159,8 @@ class CommandGate:
             elif isinstance(event, DetectorReset):
                 self._closed_since = None
                 decisions.extend(self._refuse_pending(event.t_pupil_s, f"blink detector reset: {event.reason}"))
+                if event.t_pupil_s < self._eye_t:  # the clock went back: nothing of the old time base compares
+                    self._forget_clocks()
         self._eye_t = max(self._eye_t, float(t_pupil_s))
         horizon = self._eye_t - self._keep_s()
         while self._closures and self._closures[0][1] < horizon:
@@ -168,10 +170,15 @@ class CommandGate:
     def reset(self, t_pupil_s: float, reason: str) -> list[CommandDecision]:
         """Forget all history; pending double blinks are refused with ``reason``."""
         decisions = self._refuse_pending(t_pupil_s, reason)
+        self._forget_clocks()
+        return decisions
+
+    def _forget_clocks(self) -> None:
+        """Drop what is measured in the present time base (a reset, or Pupil time set back)."""
         self._gaze.clear()
         self._closures.clear()
         self._closed_since = None
-        return decisions
+        self._gaze_t = self._eye_t = self._last_command_s = -math.inf
 
     def _keep_s(self) -> float:
         p = self.params

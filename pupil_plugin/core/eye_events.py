@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from shared.messages import EyeStatus
-from pupil_plugin.core.blink_detector import Blink, BlinkDetector, BlinkEvent, DoubleBlink
+from pupil_plugin.core.blink_detector import Blink, BlinkDetector, BlinkEvent, DetectorReset, DoubleBlink
 from pupil_plugin.core.blink_profile import BlinkProfile
 from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.command_gate import CommandDecision, CommandGate
@@ -255,7 +255,10 @@ class EyeEventDetector:
         """Feed one eye-openness sample; returns the blink events and any decisions they settled."""
         events = self.blinks.update(sample)
         self._openness[sample.eye_id] = sample
-        self._eye_t = max(self._eye_t, sample.t_pupil_s)
+        if sample.t_pupil_s < self._eye_t and any(isinstance(e, DetectorReset) for e in events):
+            self._eye_t = sample.t_pupil_s  # this eye's clock went back (Pupil time set): the stream starts again
+        else:
+            self._eye_t = max(self._eye_t, sample.t_pupil_s)
         for event in events:
             if isinstance(event, Blink):
                 self._latched_blink = True

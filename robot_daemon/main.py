@@ -18,6 +18,7 @@ from robot_daemon.arm import Arm
 from robot_daemon.config import ConfigError, DaemonConfig, default_config_text, load_config
 from robot_daemon.service import Service
 from robot_daemon.systemd_notify import SYSLOG_PRIORITY, Notifier, under_journald
+from shared.transport import missing_files, to_zenoh_config
 
 __all__ = ["main", "build_arm", "ScaledClock", "configure_logging"]
 
@@ -116,6 +117,16 @@ def main(argv: list[str] | None = None) -> int:
         log.error("invalid configuration: %s", e)
         return 2
     if args.check_config:
+        # What the daemon would find at start: the certificate, key and password files, and Zenoh's own checks.
+        missing = missing_files(config.zenoh)
+        if missing:
+            log.error("invalid configuration: %s: cannot read %s", args.config, "; ".join(missing))
+            return 2
+        try:
+            to_zenoh_config(config.zenoh)
+        except ValueError as e:
+            log.error("invalid configuration: %s: %s", args.config, e)
+            return 2
         print(f"{args.config}: ok (robot {config.robot.robot_id}, backend {config.robot.backend})")
         return 0
 

@@ -35,6 +35,7 @@ __all__ = [
     "SessionOpenError",
     "zenoh_settings",
     "to_zenoh_config",
+    "missing_files",
     "open_session",
     "publisher_options",
 ]
@@ -190,6 +191,11 @@ class TransportConfig:
                 copy = json.loads(json.dumps(self.access_control, allow_nan=False))
             except (TypeError, ValueError) as e:
                 raise ValueError(f"access_control must be JSON-able: {e}") from None
+            # Zenoh takes rules without `enabled` and ignores them all: an ACL copied without that one line would
+            # let every session in, silently. Leave the table out to run without access control.
+            if copy.get("enabled") is not True:
+                raise ValueError(f"access_control is given but its enabled is {copy.get('enabled')!r}, not true: "
+                                 "Zenoh would ignore every rule (leave the table out to run without access control)")
             object.__setattr__(self, "access_control", copy)
 
     def _check_tls_matches_endpoints(self) -> None:
@@ -265,6 +271,26 @@ def zenoh_settings(cfg: TransportConfig) -> list[tuple[str, object]]:
     if cfg.timestamping is not None:
         settings.append(("timestamping/enabled", cfg.timestamping))
     return settings
+
+
+def missing_files(cfg: TransportConfig) -> list[str]:
+    """The certificate, key and password files ``cfg`` names that cannot be read, as ``"field: path (why)"``."""
+    named = []
+    if cfg.tls is not None:
+        named += [(f"tls.{f.name}", getattr(cfg.tls, f.name)) for f in fields(cfg.tls) if f.name.endswith(
+            ("_certificate", "_private_key"))]
+    if cfg.usrpwd is not None:
+        named.append(("usrpwd.dictionary_file", cfg.usrpwd.dictionary_file))
+    problems = []
+    for field_name, path in named:
+        if path is None:
+            continue
+        try:
+            with open(path, "rb"):
+                pass
+        except OSError as e:
+            problems.append(f"{field_name}: {path} ({e.strerror or e})")
+    return problems
 
 
 def to_zenoh_config(cfg: TransportConfig):

@@ -234,6 +234,18 @@ def test_check_config(tmp_path, capsys):
     assert "bad.toml: [robot]: unknown key 'robot_idd'" in capsys.readouterr().err
 
 
+def test_check_config_reads_the_certificate_files_as_the_daemon_will(tmp_path, capsys):
+    # The daemon fails at start when a certificate or key cannot be read; the check must say so first.
+    config = tmp_path / "mtls.toml"
+    config.write_text("[zenoh]\nlisten = ['tls/127.0.0.1:7448']\n[zenoh.tls]\n"
+                      "root_ca_certificate = '/nonexistent/ca.pem'\nlisten_certificate = '/nonexistent/daemon.pem'\n"
+                      "listen_private_key = '/nonexistent/daemon.key'\nenable_mtls = true\n")
+    assert main(["--config", str(config), "--check-config"]) == 2
+    err = capsys.readouterr().err
+    for field in ("tls.root_ca_certificate: /nonexistent/ca.pem", "tls.listen_certificate", "tls.listen_private_key"):
+        assert field in err, err
+
+
 def test_usage_errors_exit_2(capsys):
     assert main([]) == 2
     assert "--config FILE is required" in capsys.readouterr().err

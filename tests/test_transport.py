@@ -222,6 +222,9 @@ def test_unknown_keys_are_refused_by_name(section, d, named):
     ({"access_control": ["rule"]}, "access_control must be a table"),
     ({"access_control": {"x": float("nan")}}, "JSON-able"),
     ({"access_control": {"x": {1, 2}}}, "JSON-able"),
+    # Zenoh ignores every rule of a table without `enabled = true`: every session would get in.
+    ({"access_control": {"default_permission": "deny", "rules": []}}, "not true"),
+    ({"access_control": {"enabled": False, "default_permission": "deny"}}, "not true"),
     ({"tls": "on"}, "tls must be a table"),
     ({"tls": {"root_ca_certificate": "ca.pem"}}, "no listen or connect endpoint uses tls/"),
     ({"listen": ["tls/127.0.0.1:7448"]}, "needs tls.listen_certificate"),

@@ -6,9 +6,9 @@ One thread does everything that touches the arm. Each cycle, at ``[robot] contro
 1. liveliness changes of the trackers (a lost tracker stops the arm in this cycle);
 2. poll the arm — or, after a fault, try to reconnect with backoff;
 3. the newest goal (``RingChannel(1)``: latest wins, nothing queues up), then the commands that arrived, in
-   order (a ring of 64: a stop is not lost behind the commands that follow it, a flood drops its oldest), each decoded strictly, gated (arm
-   ready, not busy for a goal, sending tracker alive) and checked by the safety envelope, then handed to the
-   arm;
+   order (a ring of 64: a stop is not lost behind the commands that follow it, a flood drops its oldest),
+   each decoded strictly, gated (arm ready, not busy for a goal, sending tracker alive) and checked by the
+   safety envelope, then handed to the arm;
 4. publish refusals, the state (at ``state_rate_hz`` and whenever it changes), answer status queries.
 
 Zenoh delivers into channels only; no Zenoh callback exists, so nothing on a Zenoh thread can block, drive
@@ -343,7 +343,7 @@ class Controller:
         return None
 
     def _busy(self, what: str) -> tuple[str, str] | None:
-        """Why the arm cannot take ``what`` (a goal or gripper command) now, or None."""
+        """Why the arm cannot take the goal ``what`` now, or None (gripper commands are checked in _on_command)."""
         if self._mode in (ArmMode.MOVING, ArmMode.HOMING):
             return "busy", f"{what}: the arm is {self._mode.value}; stop it first or wait until it arrives"
         # Stopped (on request, after a stall, a lost tracker or a fault) is not standing yet while it brakes, nor is

@@ -48,6 +48,7 @@ from pupil_plugin.plugin_settings import (
     PluginSettings,
     depth_coefficients_from_text,
     depth_coefficients_text,
+    is_d400,
     pipeline_config_from_settings,
     settings_from_init_dict,
     transport_from_settings,
@@ -82,10 +83,11 @@ _SLIDERS = (("radius_m", "Radius [m]", 0.005, 0.2, 0.005),
 _FLOAT32_ROUNDING = 1e-6  # relative: float32's 6e-8, grown by pyglui's step arithmetic
 _SLIDER_GRIDS = {name: (low, high, step) for name, _label, low, high, step in _SLIDERS}
 _MODE_LABELS = {"closest_marker": "closest marker", "gaze_intersection": "gaze intersection"}
-#: The depth correction choices: value, label, coefficients (None: whatever the text field holds).
-_DEPTH_PRESETS = (("thesis", "thesis R200 (Eq. 4.1)", THESIS_DEPTH_COEFFICIENTS),
+#: The depth correction choices: value, label, the setting (None: by the camera; "custom": the text field's).
+_DEPTH_PRESETS = (("camera", "by camera (none for a D400, else Eq. 4.1)", None),
+                  ("thesis", "thesis R200 (Eq. 4.1)", THESIS_DEPTH_COEFFICIENTS),
                   ("identity", "none (identity, e.g. D400)", DepthCorrection.identity().coefficients),
-                  ("custom", "custom (typed below)", None))
+                  ("custom", "custom (typed below)", "custom"))
 # Corner i of a box has the sign bits (x, y, z) of i; an edge joins corners that differ in one bit.
 _BOX_EDGES = tuple((i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1)
 
@@ -168,6 +170,7 @@ class Gaze_Robot_Control(Plugin):
         self._frame_t = -math.inf
         self._intrinsics_cache: tuple = (None, None, None)
         self._camera_warning = ""
+        self._built_for_camera = ""  # the video source's name when the pipeline was built
         self._menu_t = -math.inf
         self._status_texts: dict[str, object] = {}
         self._last_gaze_norm = None
@@ -233,19 +236,29 @@ class Gaze_Robot_Control(Plugin):
 
     def depth_correction_preset(self) -> str:
         """Which of the menu's depth correction choices the setting is."""
+        if self.settings.depth_correction is None:
+            return "camera"
         correction = DepthCorrection(self.settings.depth_correction)
         if correction.is_identity:
             return "identity"
         return "thesis" if correction.coefficients == THESIS_DEPTH_COEFFICIENTS else "custom"
 
     def set_depth_correction_preset(self, preset: str) -> bool:
-        presets = {value: coefficients for value, _label, coefficients in _DEPTH_PRESETS}
+        presets = {value: setting for value, _label, setting in _DEPTH_PRESETS}
         if preset not in presets:
             self._problems = [f"depth correction: unknown choice {preset!r}"]
             return False
-        if presets[preset] is None:
-            return True  # "custom": the text field holds the coefficients
+        if presets[preset] == "custom":  # the text field holds the coefficients: keep those in use
+            return self.set_setting("depth_correction", self.depth_coefficients())
         return self.set_setting("depth_correction", presets[preset])
+
+    def depth_coefficients(self) -> tuple[float, ...]:
+        """The depth correction in use: the setting's, or the one it leaves to the current camera."""
+        return self.settings.depth_coefficients(self._camera_name())
+
+    def _camera_name(self) -> str:
+        name = getattr(getattr(self.g_pool, "capture", None), "device_name", "")
+        return name if isinstance(name, str) else ""
 
     # --- start / stop -------------------------------------------------------------------------------
 
@@ -289,7 +302,8 @@ class Gaze_Robot_Control(Plugin):
         if self._runner is not None:
             self._runner.close()
             self._runner = None
-        config = pipeline_config_from_settings(self.settings)
+        self._built_for_camera = self._camera_name()
+        config = pipeline_config_from_settings(self.settings, camera_name=self._built_for_camera)
         if not config:
             self._config, self._config_error = None, config.reason
             logger.error("Gaze Robot Control: %s", config.reason)
@@ -426,9 +440,10 @@ class Gaze_Robot_Control(Plugin):
     def _intrinsics(self, size) -> CameraIntrinsics | str:
         model = getattr(getattr(self.g_pool, "capture", None), "intrinsics", None)
         self._camera_warning = _DUMMY_INTRINSICS_WARNING if getattr(model, "cam_type", "") == "dummy" else ""
-        camera = getattr(getattr(self.g_pool, "capture", None), "device_name", "")
-        if isinstance(camera, str) and camera.startswith("Intel RealSense D") \
-                and tuple(self.settings.depth_correction) == THESIS_DEPTH_COEFFICIENTS:
+        camera = self._camera_name()
+        if self.settings.depth_correction is None and camera != self._built_for_camera:
+            self._needs_rebuild = True  # the camera chooses the correction, and it came online or changed
+        elif is_d400(camera) and self.settings.depth_correction == THESIS_DEPTH_COEFFICIENTS:
             self._camera_warning = _R200_CORRECTION_ON_D400.format(camera=camera)
         cached_model, cached_size, cached = self._intrinsics_cache
         if cached_model is model and cached_size == size and cached is not None:
@@ -595,7 +610,7 @@ class Gaze_Robot_Control(Plugin):
                                   setter=lambda preset: self._guard("setting the depth correction",
                                                                     self.set_depth_correction_preset, preset)))
         params.append(ui.Text_Input("depth_correction", None, label="Depth polynomial [m], highest power first",
-                                    getter=lambda: depth_coefficients_text(self.settings.depth_correction),
+                                    getter=lambda: depth_coefficients_text(self.depth_coefficients()),
                                     setter=lambda text: self._guard("setting depth_correction",
                                                                     self.set_depth_correction_text, text)))
         params.append(ui.Switch("worker_thread", None, label="Pipeline on a worker thread",

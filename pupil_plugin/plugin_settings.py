@@ -38,6 +38,7 @@ __all__ = [
     "settings_from_init_dict",
     "depth_coefficients_from_text",
     "depth_coefficients_text",
+    "is_d400",
     "pipeline_config_from_settings",
     "transport_from_settings",
 ]
@@ -61,9 +62,16 @@ def _text(name: str, value) -> str:
     return value
 
 
-def _depth_coefficients(value) -> tuple[float, ...]:
+def is_d400(camera_name) -> bool:
+    """Whether a video source's ``device_name`` is a RealSense D400 (librealsense names them "Intel RealSense D4…")."""
+    return isinstance(camera_name, str) and camera_name.startswith("Intel RealSense D")
+
+
+def _depth_coefficients(value) -> tuple[float, ...] | None:
     # A saved session holds a list (msgpack has no tuples); strings and bools are not coefficients even though
-    # numpy would read "1.5" and True as numbers.
+    # numpy would read "1.5" and True as numbers. None: chosen by the camera.
+    if value is None:
+        return None
     if not isinstance(value, (list, tuple)):
         raise ValueError("depth_correction must be a list of polynomial coefficients (highest power first, "
                          f"depth in metres), got {value!r}")
@@ -144,11 +152,12 @@ class PluginSettings:
     worker_thread : bool
         Run the pipeline on a worker thread that drops stale world frames (Capture default). Off: every frame is
         processed inside the world loop, which then waits for it.
-    depth_correction : tuple of float
+    depth_correction : tuple of float or None
         The depth correction polynomial ``corrected_m = polyval(depth_correction, measured_m)``, highest power
-        first, metres (``DepthCorrection``; applied to marker depth and to gaze intersection). Default: the
-        thesis's R200 fit, Eq. 4.1; ``(1.0, 0.0)`` corrects nothing; ``gaze-robot fit-depth`` fits one for a
-        camera. Saved as a list.
+        first, metres (``DepthCorrection``; applied to marker depth and to gaze intersection). ``(1.0, 0.0)``
+        corrects nothing; ``gaze-robot fit-depth`` fits one for a camera. Saved as a list. Default None: by the
+        camera (:meth:`depth_coefficients`): none for a RealSense D400, whose depth has no such bias, and the
+        thesis's R200 fit, Eq. 4.1, for any other source (the simulator's recordings carry the R200's bias).
     """
 
     enabled: bool = False
@@ -166,7 +175,7 @@ class PluginSettings:
     zenoh_config_path: str = ""
     eye_status_rate_hz: float = 30.0
     worker_thread: bool = True
-    depth_correction: tuple[float, ...] = THESIS_DEPTH_COEFFICIENTS
+    depth_correction: tuple[float, ...] | None = None
 
     def __post_init__(self):
         for name in ("enabled", "worker_thread"):
@@ -200,8 +209,15 @@ class PluginSettings:
         """msgpack-native dict of every setting (what ``get_init_dict()`` returns)."""
         init = asdict(self)
         # A list is what msgpack gives back: a saved and reloaded session compares equal.
-        init["depth_correction"] = list(self.depth_correction)
+        if self.depth_correction is not None:
+            init["depth_correction"] = list(self.depth_correction)
         return init
+
+    def depth_coefficients(self, camera_name: str = "") -> tuple[float, ...]:
+        """The depth correction in use with the camera a video source names (``device_name``; "" unknown)."""
+        if self.depth_correction is not None:
+            return self.depth_correction
+        return DepthCorrection.identity().coefficients if is_d400(camera_name) else THESIS_DEPTH_COEFFICIENTS
 
     @property
     def keys(self) -> TrackerKeys:
@@ -248,8 +264,10 @@ def _blink_profile(settings: PluginSettings) -> BlinkProfile:
     return load_blink_profile(Path(settings.blink_profile_path).expanduser())
 
 
-def pipeline_config_from_settings(settings: PluginSettings) -> PipelineConfig | SettingsProblem:
-    """Load the workspace and blink profile the settings name and build the pipeline's configuration."""
+def pipeline_config_from_settings(settings: PluginSettings, *,
+                                  camera_name: str = "") -> PipelineConfig | SettingsProblem:
+    """Load the workspace and blink profile the settings name and build the pipeline's configuration;
+    ``camera_name`` (the video source's ``device_name``) chooses the depth correction the settings leave to it."""
     path = Path(settings.workspace_path).expanduser() if settings.workspace_path else default_workspace_path()
     try:
         workspace = load_workspace(path)
@@ -263,7 +281,7 @@ def pipeline_config_from_settings(settings: PluginSettings) -> PipelineConfig | 
         intersection = replace(IntersectionParams(), mode=settings.intersection_shape, radius_m=settings.radius_m,
                                cone_half_angle_deg=settings.cone_half_angle_deg)
         mode = GoalMethod(settings.mode)
-        localizer = replace(LocalizerParams(), correction=DepthCorrection(settings.depth_correction))
+        localizer = replace(LocalizerParams(), correction=DepthCorrection(settings.depth_coefficients(camera_name)))
         return PipelineConfig(
             workspace=workspace, profile=profile, mode=mode, localizer=localizer, intersection=intersection,
             stability=replace(StabilityParams(), window_s=settings.stability_window_s),

@@ -289,7 +289,8 @@ def test_menu_depth_correction_choice_and_polynomial_reach_the_pipeline_and_the_
     elements = {getattr(e, "attribute_name", None): e for e in plugin.menu.walk()}
     choice, text = elements["depth_correction_preset"], elements["depth_correction"]
     assert isinstance(choice, pupil_host.Selector) and isinstance(text, pupil_host.Text_Input)
-    assert choice.value == "thesis" and text.value == "-0.0158, 0.0798, 0.8361, 0.0933"
+    # By the camera: the host's test source is no D400, so the thesis polynomial is in use and shown.
+    assert choice.value == "camera" and text.value == "-0.0158, 0.0798, 0.8361, 0.0933"
     world.step()
     assert plugin._runner.pipeline.config.localizer.correction == DepthCorrection()
 
@@ -315,6 +316,11 @@ def test_menu_depth_correction_choice_and_polynomial_reach_the_pipeline_and_the_
         assert "depth_correction" in plugin.status_lines()["settings"], bad
     assert not plugin.set_depth_correction_preset("r300") and "r300" in plugin.status_lines()["settings"]
     assert not plugin._faults
+    choice.set("camera")
+    assert plugin.settings.depth_correction is None and choice.value == "camera"
+    choice.set("custom")  # from "by camera": the coefficients in use become the typed ones
+    assert plugin.settings.depth_correction == THESIS_DEPTH_COEFFICIENTS and choice.value == "thesis"
+    text.set("[0.004, 0.99, 0.012]")
 
     session = world.close()  # saved through msgpack, as Pupil does
     assert session[0][1]["depth_correction"] == [0.004, 0.99, 0.012]
@@ -450,10 +456,27 @@ def test_the_dummy_intrinsics_warning_stays_until_the_camera_changes(hosts, sess
     assert "dummy intrinsics" not in plugin.status_lines()["settings"]
 
 
+def test_by_default_a_d400_gets_no_correction_once_its_name_is_known(hosts, session):
+    world, _eye = hosts
+    plugin = world.add(Gaze_Robot_Control, dict(INLINE))
+    frame, depth = session.world_frame(0)
+    world.step(frame=frame, depth_frame=depth)
+    assert plugin._runner.pipeline.config.localizer.correction == DepthCorrection(THESIS_DEPTH_COEFFICIENTS)
+    world.g_pool.capture.device_name = "Intel RealSense D435"  # the RealSense source came online
+    for i in (1, 2):
+        frame, depth = session.world_frame(i)
+        world.step(frame=frame, depth_frame=depth)
+    assert plugin._runner.pipeline.config.localizer.correction.is_identity
+    elements = {getattr(e, "attribute_name", None): e for e in plugin.menu.walk()}
+    assert elements["depth_correction_preset"].value == "camera" and elements["depth_correction"].value == "1.0, 0.0"
+    assert "R200" not in plugin.status_lines()["settings"]
+    assert plugin.settings.depth_correction is None and plugin.get_init_dict()["depth_correction"] is None
+
+
 def test_a_d400_with_the_thesis_r200_correction_is_warned_about_until_it_is_changed(hosts, session):
     world, _eye = hosts
     world.g_pool.capture.device_name = "Intel RealSense D435"
-    plugin = world.add(Gaze_Robot_Control, dict(INLINE))
+    plugin = world.add(Gaze_Robot_Control, dict(INLINE, depth_correction=list(THESIS_DEPTH_COEFFICIENTS)))
     frame, depth = session.world_frame(0)
     world.step(frame=frame, depth_frame=depth)
     assert "R200 polynomial" in plugin.status_lines()["settings"]

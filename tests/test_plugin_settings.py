@@ -94,9 +94,18 @@ def test_transport_is_a_client_with_the_tracker_lease(tmp_path):
 
 # --- the depth correction polynomial -----------------------------------------------------------------------------
 
-def test_depth_correction_defaults_to_the_thesis_and_survives_a_saved_session():
-    assert PluginSettings().depth_correction == THESIS_DEPTH_COEFFICIENTS == (-0.0158, 0.0798, 0.8361, 0.0933)
+def test_depth_correction_defaults_to_the_camera_and_survives_a_saved_session():
+    default = PluginSettings()
+    assert default.depth_correction is None
+    # By the camera: none for a RealSense D400, thesis Eq. 4.1 (the R200's, and the simulator's bias) otherwise.
+    assert default.depth_coefficients("Intel RealSense D435") == (1.0, 0.0)
+    assert default.depth_coefficients("Intel RealSense D415") == (1.0, 0.0)
+    for other in ("", "Pupil Cam1 ID2", "Intel RealSense R200"):
+        assert default.depth_coefficients(other) == (-0.0158, 0.0798, 0.8361, 0.0933) == THESIS_DEPTH_COEFFICIENTS
+    saved = msgpack.unpackb(msgpack.packb(default.to_init_dict(), use_bin_type=True), raw=False)
+    assert saved["depth_correction"] is None and settings_from_init_dict(saved) == (default, ())
     s = PluginSettings(depth_correction=[0.002, 0.99, 0.01])
+    assert s.depth_coefficients("Intel RealSense D435") == (0.002, 0.99, 0.01)  # a chosen one holds on any camera
     assert s.depth_correction == (0.002, 0.99, 0.01)
     saved = msgpack.unpackb(msgpack.packb(s.to_init_dict(), use_bin_type=True), raw=False)  # as Pupil saves it
     assert saved == s.to_init_dict() and saved["depth_correction"] == [0.002, 0.99, 0.01]
@@ -106,14 +115,14 @@ def test_depth_correction_defaults_to_the_thesis_and_survives_a_saved_session():
 
 @pytest.mark.parametrize("value, message", [
     ([], "not empty"), ([1.0, float("nan")], "finite"), ((float("inf"),), "finite"), ([10**400, 0], "finite"),
-    ("1, 0", "list of polynomial coefficients"), (None, "list of polynomial coefficients"), (1.0, "list"),
+    ("1, 0", "list of polynomial coefficients"), (1.0, "list"),
     ([True, 0.0], "numbers"), (["1", "0"], "numbers"), ([[1.0], [0.0]], "numbers"),
 ])
 def test_bad_depth_corrections_are_refused_with_a_reason(value, message):
     with pytest.raises(ValueError, match=f"depth_correction.*{message}"):
         PluginSettings().replace(depth_correction=value)
     s, problems = settings_from_init_dict({"depth_correction": value})
-    assert s.depth_correction == THESIS_DEPTH_COEFFICIENTS
+    assert s.depth_correction is None
     assert len(problems) == 1 and "'depth_correction'" in problems[0] and "using the default" in problems[0]
 
 
@@ -144,6 +153,16 @@ def test_the_depth_correction_setting_reaches_the_localizer(coefficients):
     config = pipeline_config_from_settings(PluginSettings(depth_correction=coefficients))
     assert config.localizer.correction == DepthCorrection(coefficients)
     assert replace(config.localizer, correction=LocalizerParams().correction) == LocalizerParams()
+
+
+def test_the_camera_chooses_the_correction_the_settings_leave_to_it():
+    d400 = pipeline_config_from_settings(PluginSettings(), camera_name="Intel RealSense D435")
+    assert d400.localizer.correction.is_identity
+    unknown = pipeline_config_from_settings(PluginSettings())
+    assert unknown.localizer.correction == DepthCorrection(THESIS_DEPTH_COEFFICIENTS)
+    chosen = pipeline_config_from_settings(PluginSettings(depth_correction=THESIS_DEPTH_COEFFICIENTS),
+                                           camera_name="Intel RealSense D435")
+    assert chosen.localizer.correction == DepthCorrection(THESIS_DEPTH_COEFFICIENTS)
 
 
 def test_identity_correction_puts_the_gaze_point_of_an_unbiased_camera_on_the_target():

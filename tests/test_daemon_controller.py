@@ -156,6 +156,19 @@ def test_a_goal_is_executed_and_its_arrival_reported():
     assert controller.status()["accepted_goals"] == 1
 
 
+def test_a_goal_accepted_after_an_arrival_is_not_reported_reached_in_its_own_cycle():
+    controller, arm, clock = started()
+    reachable = arm.arm.poll(clock.t_s).orientation_wxyz
+    run(controller, clock, CycleInput(goal=goal(clock, 1, orientation=reachable)))
+    until(controller, clock, lambda o: o.state.goal_reached)
+    standing(controller, clock)
+    clock.t_s += 1.0
+    out = run(controller, clock, CycleInput(goal=goal(clock, 2, (0.25, -0.35, 0.45), orientation=reachable)))
+    assert out.refusals == () and len(arm.moves) == 2
+    assert out.state.goal_sequence == 2 and out.state.mode is ArmMode.MOVING and not out.state.goal_reached
+    assert out.changed  # subscribers see goal 2 under way, not goal 1's arrival relabelled
+
+
 @pytest.mark.parametrize("payload, field", [
     (b"", None),
     (b"\xc1", None),
@@ -244,6 +257,15 @@ def test_allowed_trackers_only():
     assert "stop" not in arm.names()
 
 
+def test_a_command_from_a_tracker_outside_the_allowed_list_is_refused_and_never_moves_the_arm():
+    controller, arm, clock = started(tracker={"allowed": ["t1"]})  # t1 is alive: only the allow-list refuses
+    out = run(controller, clock, CycleInput(commands=(command(clock, 1, CommandKind.HOME, tracker="intruder"),)))
+    assert [(r.check, r.tracker_id) for r in out.refusals] == [("tracker", "intruder")]
+    assert "not allowed" in out.refusals[0].reason
+    assert arm.names() == ["connect"] and out.state.mode is ArmMode.IDLE
+    assert controller.status()["accepted_commands"] == 0
+
+
 def test_losing_one_of_two_trackers():
     for stop_on_any_loss, stops in ((True, True), (False, False)):
         controller, arm, clock = make(tracker={"stop_on_any_loss": stop_on_any_loss})
@@ -314,6 +336,23 @@ def test_a_goal_while_the_arm_moves_is_refused_busy_and_taken_once_it_stands():
     standing(controller, clock)
     assert run(controller, clock, CycleInput(goal=goal(clock, 3, (0.35, -0.25, 0.35)))).refusals == ()
     assert len(arm.moves) == 2 and controller.status()["refusals"] == {"busy": 1, "sequence": 1}
+
+
+def test_a_goal_refused_busy_uses_up_neither_its_sequence_nor_the_rate_interval():
+    controller, arm, clock = started()  # min_goal_interval_s 0.5 (the default)
+    reachable = arm.arm.poll(clock.t_s).orientation_wxyz
+    targets = [(0.25, -0.35, 0.45), (0.30, -0.30, 0.40)]  # 8.7 cm apart: each move takes longer than 0.5 s
+    run(controller, clock, CycleInput(goal=goal(clock, 1, orientation=reachable)))
+    for busy_sequence, retry_sequence, target in ((2, 2, targets[0]), (3, 4, targets[1])):
+        until(controller, clock, lambda o: o.state.goal_reached)
+        out = run(controller, clock, CycleInput(goal=goal(clock, busy_sequence, target, orientation=reachable)))
+        assert [r.check for r in out.refusals] == ["busy"]
+        busy_at_s = clock.t_s
+        standing(controller, clock)
+        assert clock.t_s - busy_at_s < 0.5  # had the busy goal counted as accepted, the rate limit would refuse
+        out = run(controller, clock, CycleInput(goal=goal(clock, retry_sequence, target, orientation=reachable)))
+        assert out.refusals == () and out.state.goal_sequence == retry_sequence and arm.moves[-1][1] == target
+    assert controller.status()["refusals"] == {"busy": 2} and controller.status()["accepted_goals"] == 3
 
 
 def test_a_goal_while_the_arm_still_brakes_after_a_stop_is_refused_busy():
@@ -414,16 +453,17 @@ def test_samples_waiting_while_the_arm_connects_are_never_acted_on():
 
 def test_a_goal_from_before_a_restart_is_never_executed_after_it():
     controller, arm, clock = started()
-    old = goal(clock, 5)
-    run(controller, clock, CycleInput(goal=old))
-    assert len(arm.moves) == 1
-    standing(controller, clock)
-    # The daemon restarts (a new controller: fresh sequence state), a second later, as fast as systemd can.
-    clock.t_s += 1.0
+    old = goal(clock, 5)  # decided just before the daemon crashed, never taken
+    # The daemon restarts (a new controller: fresh sequence state) 0.2 s later: the goal is still well inside
+    # its 500 ms age limit, so only "decided before the arm became ready" can refuse it.
+    clock.t_s += 0.2
     restarted = Controller(arm, config_from_dict({}), clock_s=clock, clock_unix_ns=clock.unix_ns)
     run(restarted, clock, CycleInput(liveliness=(alive(),)))
     out = run(restarted, clock, CycleInput(goal=old))
-    assert out.refusals[0].check == "freshness" and len(arm.moves) == 1
+    assert [(r.check, r.sequence) for r in out.refusals] == [("freshness", 5)]
+    assert "before the arm became ready" in out.refusals[0].reason and arm.moves == []
+    assert run(restarted, clock, CycleInput(goal=goal(clock, 5))).refusals == ()  # the same goal decided now
+    assert len(arm.moves) == 1
 
 
 def test_stop_and_close():

@@ -101,6 +101,17 @@ def test_allowed_trackers_and_frames():
     assert judge(goal(tracker="alice"), config=config)[0]
 
 
+def test_commands_from_a_tracker_outside_the_allowed_list_are_refused():
+    config = EnvelopeConfig(allowed_trackers=("alice",))
+    for kind in (CommandKind.HOME, CommandKind.GRIPPER_OPEN, CommandKind.STOP):  # a stop from mallory too
+        command = ArmCommand(sequence=1, t_unix_ns=NOW_NS, kind=kind, tracker_id="mallory")
+        verdict, state = check_command(command, EnvelopeState(), config, now_unix_ns=NOW_NS, now_monotonic_s=1.0)
+        assert not verdict and verdict.check == "tracker" and "'mallory'" in verdict.reason
+        assert state == EnvelopeState()  # its sequence is not recorded
+    home = ArmCommand(sequence=1, t_unix_ns=NOW_NS, kind=CommandKind.HOME, tracker_id="alice")
+    assert check_command(home, EnvelopeState(), config, now_unix_ns=NOW_NS, now_monotonic_s=1.0)[0]
+
+
 def test_commands():
     stop = ArmCommand(sequence=1, t_unix_ns=NOW_NS, kind=CommandKind.STOP)
     config = EnvelopeConfig(min_command_interval_s=1.0)

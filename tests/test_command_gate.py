@@ -164,6 +164,28 @@ def test_bad_confidence_is_refused():
     assert not d and "confidence too low" in d.reason
 
 
+@pytest.mark.parametrize("gap_end_s, accepted", [(1.15, True), (1.25, False), (1.75, False)])
+def test_confident_gaze_must_cover_most_of_the_window_before_the_first_blink(gap_end_s, accepted):
+    # The window before is [2.0 - 0.1 - 1.0, 2.0 - 0.1] = [0.9, 1.9] s (onset, fixation lead, fixation length); a
+    # gaze-stream gap up to gap_end_s leaves 1.9 - gap_end_s of it covered, of the 0.7 s needed.
+    rng = np.random.default_rng(13)
+    points = [p for p in gaze(0.0, 4.0, at((0.3, 0.7)), rng=rng) if not 0.0 <= p.t_pupil_s < gap_end_s]
+    (d,) = replay(CommandGate(), points, events_for(FIRST, SECOND))
+    if accepted:
+        assert d and d.reason == "accepted"
+    else:
+        covered = f"{1.9 - gap_end_s:.2f}"
+        assert not d and d.reason == f"confident gaze covers only {covered} s of the 1.00 s before the first blink"
+
+
+def test_confident_gaze_must_cover_most_of_the_window_after_the_second_blink():
+    # The window after is [2.55 + 0.1, 2.55 + 0.1 + 0.4] = [2.65, 3.05] s; gaze stops at 2.76 s, resumes at 3.1 s.
+    rng = np.random.default_rng(14)
+    points = [p for p in gaze(0.0, 4.0, at((0.3, 0.7)), rng=rng) if not 2.76 <= p.t_pupil_s < 3.1]
+    (d,) = replay(CommandGate(), points, events_for(FIRST, SECOND))
+    assert not d and "confident gaze covers only 0.1" in d.reason and "of the 0.40 s after the second blink" in d.reason
+
+
 def test_missing_gaze_times_out():
     gate = CommandGate()
     rng = np.random.default_rng(11)

@@ -6,21 +6,32 @@ requiring that the pose's x axis projects onto the world (robot base) X–Y plan
     x = ŷ_world × z,   y = z × x        (Eq. 5.4, evaluated in the world frame)
 
 which puts x in the world X–Z plane. When z is parallel to world y (a wall facing the robot, e.g. the
-thesis location #3 with normal (0, −1, 0)) the cross product vanishes; x then falls back to world X
-made orthogonal to z, the closest pose that still satisfies the rule's intent.
+thesis location #3 with normal (0, −1, 0)) the cross product vanishes. A measured normal is never exactly
+parallel, and near ±y the rule's x follows the direction of the normal's tiny x and z components: two looks
+at the same wall would roll the tool by anything up to 180°. So "parallel" means within
+``DEGENERATE_CONE_DEG`` of ±y, and there x is world −X made orthogonal to z. −X, not +X: it is what Eq. 5.4
+gives all the way from a tabletop (z = −Z) through boards leaning back to the upright wall (z = (0, ±cos t,
+−sin t) gives x = −X for every t), so that common family of surfaces keeps one roll. A continuous rule that
+equals Eq. 5.4 outside the cone cannot exist (a tangent field round a pole that winds once cannot be filled
+in without a zero), so the roll jumps at the cone's edge: by 90° for upright walls turned about the vertical, by 180° for
+surfaces leaning forward (the underside of a shelf).
 
 The goal for the tool looks *into* the surface: tool z = −normal, placed ``offset_m`` in front of it.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["orientation_from_z_axis", "goal_from_surface", "check_unit_vector"]
+__all__ = ["orientation_from_z_axis", "goal_from_surface", "check_unit_vector", "DEGENERATE_CONE_DEG"]
 
 _WORLD_X = np.array([1.0, 0.0, 0.0])
 _WORLD_Y = np.array([0.0, 1.0, 0.0])
-_DEGENERATE_SIN = 1e-6
+#: Within this angle of the reference axis a z axis counts as parallel to it (see the module docstring).
+DEGENERATE_CONE_DEG = 10.0
+_DEGENERATE_SIN = math.sin(math.radians(DEGENERATE_CONE_DEG))
 
 
 def check_unit_vector(v, *, name: str = "vector", tol: float = 1e-6) -> np.ndarray:
@@ -35,7 +46,8 @@ def check_unit_vector(v, *, name: str = "vector", tol: float = 1e-6) -> np.ndarr
 
 
 def orientation_from_z_axis(z_axis_world, *, reference_axis=_WORLD_Y) -> np.ndarray:
-    """Rotation ``R_world_pose`` (3, 3) whose third column is ``z_axis_world`` (Eq. 5.2–5.4).
+    """Rotation ``R_world_pose`` (3, 3) whose third column is ``z_axis_world`` (Eq. 5.2–5.4; within
+    ``DEGENERATE_CONE_DEG`` of the reference axis, x is world −X made orthogonal to z).
 
     Parameters
     ----------
@@ -52,7 +64,7 @@ def orientation_from_z_axis(z_axis_world, *, reference_axis=_WORLD_Y) -> np.ndar
     reference = check_unit_vector(reference_axis, name="reference_axis")
     x = np.cross(reference, z)
     if np.linalg.norm(x) < _DEGENERATE_SIN:
-        fallback = _WORLD_X if abs(z @ _WORLD_X) < 0.9 else _WORLD_Y
+        fallback = -_WORLD_X if abs(z @ _WORLD_X) < 0.9 else _WORLD_Y
         x = fallback - (fallback @ z) * z
     x /= np.linalg.norm(x)
     y = np.cross(z, x)

@@ -6,10 +6,11 @@ before the Recorder (0.9), so what it adds to ``events`` is both published on th
 1. eye openness from the eye-process plugin (IPC topic ``gazerobot.eye_openness.<id>``, polled without blocking),
    ``events["gaze"]`` and, with a new ``events["frame"]``, the aligned ``events["depth_frame"]`` and the world
    intrinsics (``g_pool.capture.intrinsics``) go to a :class:`~pupil_plugin.pipeline_runner.PipelineRunner`
-   (a worker thread by default: localisation costs tens of ms per frame);
-2. what came out goes into ``events`` as msgpack-only datums (``pupil_plugin.pupil_datums``: ``eye_status``,
-   ``headset_pose``, ``robot_goal``, ``robot_refusal``, ``eye_openness``, ``robot_command``) and, when robot control
-   is on, to the Zenoh link's thread (:class:`~pupil_plugin.zenoh_link.ZenohLink`);
+   (a worker thread by default, so a slow frame never holds up the world loop);
+2. what came out goes into ``events`` as msgpack-only datums (``pupil_plugin.pupil_datums``: ``gazerobot_eye_status``,
+   ``gazerobot_headset_pose``, ``gazerobot_goal``, ``gazerobot_refusal``, ``gazerobot_eye_openness``,
+   ``gazerobot_command``) and, when robot control is on, to the Zenoh link's thread
+   (:class:`~pupil_plugin.zenoh_link.ZenohLink`);
 3. the menu's live status is refreshed.
 
 A goal is sent only when robot control is on and the daemon's liveliness token is present; otherwise it is

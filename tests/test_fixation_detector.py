@@ -217,6 +217,18 @@ def test_clock_reset_and_bad_input():
         d.update((1.0, (0.5, 0.5), 0.9))
 
 
+def test_after_pupil_time_is_set_back_steady_gaze_fixates_again_on_the_new_samples_only():
+    d = FixationDetector()
+    rng = np.random.default_rng(6)
+    run(d, still(1000.0, 1002.0, (0.2, 0.3), rng))
+    states = run(d, still(0.0, 1.5, (0.7, 0.6), rng))  # Pupil time set back by 1000 s, gaze elsewhere
+    times = np.array([s.t_pupil_s for s in states])
+    fixating = np.array([s.is_fixating for s in states])
+    # A fresh 1 s window is needed: nothing before t = 1 s, every sample from then on.
+    assert not fixating[times < 0.99].any() and fixating[times >= 1.0].all()
+    np.testing.assert_allclose(states[-1].centroid_norm_pos, (0.7, 0.6), atol=0.003)
+
+
 @pytest.mark.parametrize("kwargs", [dict(minimum_fixation_duration_s=0), dict(dispersion_threshold=-1),
                                     dict(method="3d"), dict(min_confidence=1.5), dict(max_dispersion_deg=math.nan)])
 def test_bad_params_raise(kwargs):

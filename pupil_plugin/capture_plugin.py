@@ -383,8 +383,10 @@ class Gaze_Robot_Control(Plugin):
             self._runner.add_gaze(datum if isinstance(datum, dict) else datums.plain_datum(datum))
         if len(gaze):
             last = gaze[-1]
-            norm = (last if isinstance(last, dict) else datums.plain_datum(last)).get("norm_pos")
-            self._last_gaze_norm = norm
+            last = last if isinstance(last, dict) else datums.plain_datum(last)
+            # Not a datum (the pipeline counts it as an invalid input): the overlay keeps the last gaze it had.
+            if isinstance(last, dict):
+                self._last_gaze_norm = last.get("norm_pos")
 
     def _note_pupil(self, pupil) -> None:
         if pupil is None or len(pupil) == 0:  # Player: a Bisector or numpy array, never truth-tested

@@ -208,10 +208,11 @@ def test_exceptions_inside_the_pipeline_never_leave_recent_events(hosts, session
 def test_garbage_frames_are_reported_not_raised(hosts, bad):
     world, _eye = hosts
     plugin = world.add(Gaze_Robot_Control, dict(INLINE))
+    world.step(frame=bad)  # the frame alone: its problem must be the one reported
+    assert "world frame" in plugin.status_lines()["pipeline"], plugin.status_lines()
+    assert plugin._status.frames == 0 and not plugin._faults
     world.step(frame=bad, gaze=[{"topic": "gaze.3d.0.", "timestamp": "x"}, None, 3])
-    lines = plugin.status_lines()
-    assert "world frame" in lines["pipeline"] or plugin._status.invalid_inputs > 0, lines
-    assert plugin._status.frames == 0
+    assert plugin._status.invalid_inputs > 0 and plugin._status.frames == 0 and not plugin._faults
 
 
 def test_missing_and_mismatched_depth_still_localises_by_pnp(hosts, session):

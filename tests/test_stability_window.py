@@ -43,6 +43,44 @@ def test_not_stable_reasons():
     assert "not steady" in jumpy.estimate(2.0).reason
 
 
+def _agreeing(window, n_samples, n_agree, centre=(0.0, -0.6, 0.0)):
+    """n_samples over 1.9 s: n_agree (a majority) exactly at centre, the others 0.5 m off it along +-x, +-y, +-z
+    in turn, so that the median stays at centre and the inlier distance is min_outlier_distance_m (2 cm)."""
+    offsets = 0.5 * np.array([(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)])
+    times = np.linspace(0.0, 1.9, n_samples)
+    for i, t in enumerate(times):
+        window.add(t, np.add(centre, 0.0 if i < n_agree else offsets[(i - n_agree) % 6]), (0.0, 0.0, 1.0))
+    return times[-1]
+
+
+@pytest.mark.parametrize("n_agree, stable", [(15, False), (16, True)])
+def test_too_few_agreeing_intersections_are_not_stable(n_agree, stable):
+    window = StabilityWindow(StabilityParams(min_inlier_fraction=0.8))
+    t = _agreeing(window, 20, n_agree)
+    result = window.estimate(t)
+    if stable:  # 16 of 20 is 0.8
+        assert result and result.n_inliers == 16 and np.allclose(result.point_m, (0.0, -0.6, 0.0))
+    else:
+        assert not result and result.reason == "gaze is not steady: 15 of 20 intersections agree"
+
+
+def test_fewer_agreeing_intersections_than_min_samples_are_not_stable():
+    window = StabilityWindow(StabilityParams(min_samples=5))
+    t = _agreeing(window, 6, 4)  # 4 of 6 is above the 0.5 fraction but below 5 samples
+    assert window.estimate(t).reason == "gaze is not steady: 4 of 6 intersections agree"
+
+
+def test_out_of_order_samples_are_ignored():
+    rng = np.random.default_rng(4)
+    window = StabilityWindow()
+    t = fill(window, rng)
+    before = window.estimate(t)
+    window.add(t - 0.5, (0.5, 0.3, 0.0), (0.0, 0.0, 1.0))  # late, and far from the others
+    after = window.estimate(t)
+    assert len(window) == 60 and after.n_samples == 60
+    assert np.array_equal(after.point_m, before.point_m) and after.n_inliers == before.n_inliers
+
+
 def test_old_samples_expire():
     rng = np.random.default_rng(3)
     window = StabilityWindow()

@@ -31,7 +31,7 @@ def link_and_publisher():
     while not publisher.matching_status.matching and time.monotonic() < deadline:
         time.sleep(0.01)
     assert publisher.matching_status.matching
-    yield link, publisher
+    yield link, publisher, daemon
     publisher.undeclare()
     link.close()
     tracker.close()
@@ -51,7 +51,7 @@ def _take_commands(link, count, timeout_s=5.0):
 
 
 def test_commands_of_one_cycle_all_arrive_in_order(link_and_publisher):
-    link, publisher = link_and_publisher
+    link, publisher, _ = link_and_publisher
     now = time.time_ns()
     for sequence, kind in ((1, CommandKind.STOP), (2, CommandKind.GRIPPER_OPEN)):
         publisher.put(encode(ArmCommand(sequence=sequence, t_unix_ns=now, kind=kind, tracker_id="t1")))
@@ -61,12 +61,21 @@ def test_commands_of_one_cycle_all_arrive_in_order(link_and_publisher):
 
 
 def test_a_burst_is_handed_over_a_bounded_number_per_cycle(link_and_publisher):
-    link, publisher = link_and_publisher
+    link, publisher, daemon = link_and_publisher
+    # A second subscriber on the daemon's session: Zenoh hands each sample to both in one go, so once this one has
+    # the whole burst, the link's channel holds it too (less the last sample at most) before the first take.
+    probe = daemon.declare_subscriber(KEYS.command, zenoh.handlers.FifoChannel(256))
     now = time.time_ns()
     total = MAX_COMMANDS_PER_CYCLE + 5
     for sequence in range(1, total + 1):
         publisher.put(encode(ArmCommand(sequence=sequence, t_unix_ns=now, kind=CommandKind.STOP, tracker_id="t1")))
-    time.sleep(0.2)  # all delivered into the channel before the first take
+    received, deadline = 0, time.monotonic() + 5.0
+    while received < total:
+        assert time.monotonic() < deadline, f"only {received} of {total} commands arrived"
+        while probe.try_recv() is not None:
+            received += 1
+        time.sleep(0.005)
+    probe.undeclare()
     batches = _take_commands(link, total)
     assert max(map(len, batches)) == MAX_COMMANDS_PER_CYCLE  # the cap was reached, and held
     assert [c.sequence for batch in batches for c in batch] == list(range(1, total + 1))

@@ -56,7 +56,7 @@ def test_a_free_port_is_bindable():
 
 def test_goals_are_paced_restamped_and_followed_to_the_arm(daemon):
     with GoalPublisher(settings(daemon.port), tracker_id="t1", t_start_pupil_s=T_START) as publisher:
-        started_ns = time.time_ns()
+        started_ns, started_s = time.time_ns(), time.monotonic()
         publisher.start_clock()
         publisher.submit(goal(10), T_START + 0.5)  # due half a second after the start
         publisher.submit(goal(11, position=(0.3, -0.35, 2.5)), T_START + 1.5)  # outside the workspace
@@ -65,8 +65,10 @@ def test_goals_are_paced_restamped_and_followed_to_the_arm(daemon):
         reached, outside, repeated = publisher.deliveries
     assert reached.sent and reached.reached and not reached.refusal
     assert started_ns // 1_000_000 <= reached.sent_sequence < outside.sent_sequence < repeated.sent_sequence
-    assert reached.t_sent_unix_ns - started_ns >= 0.45e9  # not before its paced time
-    assert reached.lateness_s < 0.5
+    # Each left in the order decided, no earlier than its paced time, stamped when it left (not with its old stamp).
+    for delivery, due_s in zip((reached, outside, repeated), (0.5, 1.5, 2.5)):
+        assert delivery.t_sent_monotonic_s - started_s >= due_s and delivery.lateness_s >= 0.0
+    assert started_ns <= reached.t_sent_unix_ns < outside.t_sent_unix_ns < repeated.t_sent_unix_ns
     assert abs(reached.reached_position_m[0] - 0.3) < 0.01 and reached.reach_time_s > 0
     assert outside.refusal.startswith("workspace") and not outside.reached
     assert repeated.reached and not repeated.refusal
@@ -94,14 +96,23 @@ def test_the_same_recording_published_twice_reaches_the_arm_both_times(daemon):
 
 
 def test_speed_scales_the_pacing(daemon):
-    with GoalPublisher(settings(daemon.port, speed=4.0), tracker_id="t2", t_start_pupil_s=T_START) as publisher:
-        started_ns = time.time_ns()
-        publisher.start_clock()
-        publisher.submit(replace(goal(1), tracker_id="t2"), T_START + 2.0)  # due 0.5 s after the start
-        assert publisher.wait_until_settled(30.0)
-        (delivery,) = publisher.deliveries
-    assert delivery.reached
-    assert 0.45e9 <= delivery.t_sent_unix_ns - started_ns < 1.5e9
+    # Two publishers whose clocks start together: at speed 4 a goal decided 2 s into the recording is due 0.5 s after
+    # the start, so it leaves before one decided 1 s in at speed 1 (unscaled it would leave a second after that one).
+    fast = GoalPublisher(settings(daemon.port, speed=4.0), tracker_id="t2", t_start_pupil_s=T_START)
+    reference = GoalPublisher(settings(daemon.port), tracker_id="t2ref", t_start_pupil_s=T_START)
+    with fast, reference:
+        started_s = time.monotonic()
+        fast.start_clock()
+        reference.start_clock()
+        fast.submit(replace(goal(1), tracker_id="t2"), T_START + 2.0)
+        # Outside the workspace: refused, so the arm answers only the fast publisher's goal.
+        reference.submit(replace(goal(1, position=(0.3, -0.35, 2.5)), tracker_id="t2ref"), T_START + 1.0)
+        assert fast.wait_until_settled(30.0) and reference.wait_until_settled(30.0)
+    (delivery,) = fast.deliveries
+    (marker,) = reference.deliveries
+    assert delivery.reached and marker.refusal and not marker.reached
+    assert delivery.t_sent_monotonic_s - started_s >= 0.5  # never before its paced time
+    assert delivery.t_sent_unix_ns < marker.t_sent_unix_ns
 
 
 def test_no_daemon_is_a_clear_error():

@@ -133,6 +133,30 @@ def test_fit_recovers_a_threshold_and_timing_that_detect_every_cued_response():
     assert fit.scores.max() == len(cues) and len(fit.thresholds) == len(fit.scores)
 
 
+def test_fitted_timings_are_the_documented_formulas_of_the_users_cued_closures():
+    # docs/eye_events.md, calibration step 2: blink duration window widened to [0.5 min, 1.3 max + 30 ms] of the
+    # cued closures, double-blink wait [0.5 min, 1.3 max + 50 ms] of the gaps, gate min_closure_s 0.75 x their
+    # 10th percentile. A narrow base window (0.1-0.2 s) makes both duration bounds come from the formulas.
+    rng = np.random.default_rng(0)
+    samples, cues, _ = cued_session(rng)
+    base = BlinkProfile(blink=BlinkParams(minimum_blink_duration_s=0.1, maximum_blink_duration_s=0.2))
+    fit = fit_blink_profile(samples, cues, base=base)
+    assert fit and fit.fraction_correct == 1.0
+    answered = [r for r in fit.cue_results if r.correct]
+    durations = sorted(b.duration_s for r in answered for b in r.blinks)
+    gaps = [r.blinks[1].onset_s - r.blinks[0].offset_s for r in answered if len(r.blinks) == 2]
+    assert len(durations) == 24 and len(gaps) == 8  # 8 single and 8 double cues
+    # The 10th percentile of 24 values, linearly interpolated: rank 0.1 * 23 = 2.3.
+    p10 = durations[2] + 0.3 * (durations[3] - durations[2])
+    blink, gate = fit.profile.blink, fit.profile.gate
+    assert 0.5 * durations[0] < 0.1 and 1.3 * durations[-1] + 0.03 > 0.2  # the base window is widened both ways
+    assert blink.minimum_blink_duration_s == pytest.approx(0.5 * durations[0], rel=1e-9)
+    assert blink.maximum_blink_duration_s == pytest.approx(1.3 * durations[-1] + 0.03, rel=1e-9)
+    assert blink.minimum_double_blink_wait_s == pytest.approx(0.5 * min(gaps), rel=1e-9)
+    assert blink.maximum_double_blink_wait_s == pytest.approx(1.3 * max(gaps) + 0.05, rel=1e-9)
+    assert 0.03 < 0.75 * p10 < 0.2 and gate.min_closure_s == pytest.approx(0.75 * p10, rel=1e-9)
+
+
 def test_fit_follows_a_low_contrast_eye():
     # a dim camera: the lid raises the shade far less; the thesis threshold 0.15 would miss blinks
     rng = np.random.default_rng(1)

@@ -13,17 +13,21 @@ the plugin loads.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
-#: Exit codes: 0 written, 1 the fit failed (the reason is printed), 2 the recording or an option is unusable.
+#: Exit codes: 0 written, 1 the fit failed (the reason is printed), 2 the recording or an option is unusable (the
+#: output file included: an existing file is kept unless --force; checked before the eye video is read).
 EXIT_OK, EXIT_NO_FIT, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", metavar="REC", help="recording folder (holds info.player.json)")
     parser.add_argument("-o", "--out", default="blink_profile.json",
-                        help="profile file to write (default: %(default)s)")
+                        help="profile file to write (default: %(default)s); an existing file is refused unless "
+                             "--force")
+    parser.add_argument("--force", action="store_true", help="replace the --out file if it exists")
     parser.add_argument("--eye", choices=("0", "1", "both"), default="both",
                         help="which eye video(s) to use (default: every eye video in the recording)")
     parser.add_argument("--base", metavar="PROFILE", help="profile whose other settings are kept (default: thesis)")
@@ -45,16 +49,20 @@ def _fail(code: int, message: str) -> int:
 def _read_cues(recording, args):
     from pupil_plugin.core.blink_profile import cues_from_annotations, cues_from_notifications
 
-    cues = []
+    cues, notes = [], []
     if args.cues in ("auto", "annotations") and "annotation" in recording.streams:
         labels = {args.single_label: "blink", args.double_label: "double_blink"}
         cues = cues_from_annotations(recording.pldata("annotation"), labels=labels)
+        if cues.skipped:
+            notes.append(f"annotation.pldata: passed over {cues.skipped_text()}")
     if not cues and args.cues in ("auto", "notifications") and "notify" in recording.streams:
         cues = cues_from_notifications(recording.pldata("notify"), subject=args.cue_subject)
-    return cues
+        if cues.skipped:
+            notes.append(f"notify.pldata: passed over {cues.skipped_text()}")
+    return cues, notes
 
 
-def _openness_samples(recording, eye_id: int, params, *, quiet: bool):
+def _openness_samples(recording, eye_id: int, params, *, quiet: bool, notes: list[str]):
     from tqdm import tqdm
 
     from pupil_plugin.core.eye_events import openness_from_eye_frames
@@ -63,20 +71,37 @@ def _openness_samples(recording, eye_id: int, params, *, quiet: bool):
     prefix = f"pupil.{eye_id}."
     datums = (pupil[i] for i, topic in enumerate(pupil.topics) if topic.startswith(prefix))
     video = recording.video(f"eye{eye_id}")
-    frames = ((t, image) for _, t, image in tqdm(video.gray_frames(), total=len(video), desc=f"eye{eye_id}",
-                                                 unit="frame", disable=quiet))
-    return [s for s in openness_from_eye_frames(frames, datums, eye_id=eye_id, params=params) if s]
+    untimed = 0
+
+    def timed_frames():
+        nonlocal untimed
+        for _, t, image in tqdm(video.gray_frames(), total=len(video), desc=f"eye{eye_id}", unit="frame",
+                                disable=quiet):
+            if math.isfinite(t):
+                yield t, image
+            else:  # a damaged timestamps file: a frame without a time cannot be placed against the cues
+                untimed += 1
+
+    samples = [s for s in openness_from_eye_frames(timed_frames(), datums, eye_id=eye_id, params=params) if s]
+    if untimed:
+        notes.append(f"eye{eye_id}: left out {untimed} frame(s) whose timestamp in eye{eye_id}_timestamps.npy is "
+                     "not a finite number")
+    return samples
 
 
 def run(args: argparse.Namespace) -> int:
-    from pupil_plugin.core.blink_profile import (BlinkProfile, ProfileError, fit_blink_profile, load_blink_profile,
-                                                 save_blink_profile)
+    from pupil_plugin.core.blink_profile import (BlinkProfile, ProfileError, check_profile_destination,
+                                                 fit_blink_profile, load_blink_profile, save_blink_profile)
     from pupil_plugin.recording import PupilRecording, RecordingError
 
     try:
         base = load_blink_profile(args.base) if args.base else BlinkProfile()
     except ProfileError as exc:
         return _fail(EXIT_BAD_INPUT, str(exc))
+    try:
+        check_profile_destination(args.out, overwrite=args.force)
+    except ProfileError as exc:
+        return _fail(EXIT_BAD_INPUT, f"-o: {exc}" + (" (--force replaces it)" if Path(args.out).is_file() else ""))
     try:
         recording = PupilRecording(args.recording)
     except RecordingError as exc:
@@ -87,19 +112,24 @@ def run(args: argparse.Namespace) -> int:
                                      f"(videos: {', '.join(sorted(recording.videos)) or 'none'})")
     if "pupil" not in recording.streams:
         return _fail(EXIT_BAD_INPUT, f"{recording.path} has no pupil.pldata: the pupil centres are needed")
-    cues = _read_cues(recording, args)
+    cues, notes = _read_cues(recording, args)
     if not cues:
         return _fail(EXIT_NO_FIT, f"no cues found in {recording.path} (--cues {args.cues}, labels "
-                                  f"{args.single_label!r}/{args.double_label!r}, subject {args.cue_subject!r})")
+                                  f"{args.single_label!r}/{args.double_label!r}, subject {args.cue_subject!r})"
+                                  + "".join(f"; {note}" for note in notes))
     try:
-        samples = [s for eye in eyes for s in _openness_samples(recording, eye, base.openness, quiet=args.quiet)]
+        samples = [s for eye in eyes
+                   for s in _openness_samples(recording, eye, base.openness, quiet=args.quiet, notes=notes)]
     except (RecordingError, OSError, RuntimeError) as exc:
         return _fail(EXIT_BAD_INPUT, f"cannot read the eye video: {exc}")
     fit = fit_blink_profile(samples, cues, base=base, user=args.user,
                             fitted_from=recording.info.recording_name or recording.path.name)
     if not fit:
         return _fail(EXIT_NO_FIT, fit.reason)
-    path = save_blink_profile(fit.profile, Path(args.out))
+    try:
+        path = save_blink_profile(fit.profile, Path(args.out), overwrite=args.force)
+    except ProfileError as exc:
+        return _fail(EXIT_NO_FIT, str(exc))
     p = fit.profile
     singles = [r for r in fit.cue_results if r.cue.kind == "blink"]
     doubles = [r for r in fit.cue_results if r.cue.kind == "double_blink"]
@@ -112,6 +142,6 @@ def run(args: argparse.Namespace) -> int:
           f"{p.blink.maximum_double_blink_wait_s * 1e3:.0f} ms")
     print(f"  command gate {'on' if p.gate.enabled else 'OFF'}; each closure of a command at least "
           f"{p.gate.min_closure_s * 1e3:.0f} ms")
-    if fit.reason:
-        print(f"  note: {fit.reason}")
+    for note in ([fit.reason] if fit.reason else []) + notes:
+        print(f"  note: {note}")
     return EXIT_OK

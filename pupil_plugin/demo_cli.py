@@ -31,6 +31,8 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from pupil_plugin.simulate_cli import WORLD_FPS_RANGE, bounded_number, seed_number
+
 EXIT_OK, EXIT_BROKEN, EXIT_BAD_INPUT = 0, 1, 2
 ROBOT_ID = "demo"
 #: Small enough that simulating, replaying and driving the arm fit in two minutes on two cores (docs/demo.md).
@@ -75,10 +77,18 @@ def _size(value: str) -> tuple[int, int]:
     return width, height
 
 
-def _positive(value: str) -> float:
-    number = float(value)
-    if not (math.isfinite(number) and number > 0):
-        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+def _arm_time_scale(value: str) -> float:
+    """--arm-time-scale as the daemon will judge it: its config loader owns the bound of [sim] time_scale."""
+    from robot_daemon.config import ConfigError, config_from_text
+
+    try:
+        number = float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {value!r}") from None
+    try:  # the port does not matter here (7447, Zenoh's own)
+        config_from_text(daemon_config_text(7447, time_scale=number), source="the demo daemon")
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("the demo daemon: ")) from None
     return number
 
 
@@ -88,12 +98,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run only this scenario (repeatable; default: pick-and-place, then gaze-intersection)")
     parser.add_argument("--world-size", type=_size, default=DEFAULT_WORLD_SIZE, metavar="WxH",
                         help="simulated world camera size (default 640x360)")
-    parser.add_argument("--world-fps", type=_positive, default=DEFAULT_WORLD_FPS, metavar="FPS",
-                        help="simulated world camera rate (default %(default)s)")
-    parser.add_argument("--arm-time-scale", type=_positive, default=3.0, metavar="X",
+    parser.add_argument("--world-fps", type=bounded_number(*WORLD_FPS_RANGE), default=DEFAULT_WORLD_FPS,
+                        metavar="FPS", help="simulated world camera rate, 0.5 to 240 (default %(default)s)")
+    parser.add_argument("--arm-time-scale", type=_arm_time_scale, default=3.0, metavar="X",
                         help="the simulated arm moves X times faster than a real Jaco2 (default 3, so goals 5 s "
-                             "apart are each reached before the next)")
-    parser.add_argument("--seed", type=int, default=0, help="simulation seed (default 0)")
+                             "apart are each reached before the next; at most 100, as the daemon allows)")
+    parser.add_argument("--seed", type=seed_number, default=0, help="simulation seed, 0 to 2**63 - 1 (default 0)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -360,7 +370,11 @@ def run(args: argparse.Namespace) -> int:
     except FileExistsError as exc:
         print(f"gaze-robot demo: --out: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"gaze-robot demo: --out: cannot create {out}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     scenarios = [SCENARIOS[n] for n in (args.scenarios or list(SCENARIOS))]
     scenarios = list(dict.fromkeys(scenarios))
     port = free_loopback_port()

@@ -21,11 +21,23 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
+import re
 import sys
 from pathlib import Path
 
-#: Exit codes: 0 fitted, 1 the captures cannot determine the polynomial, 2 an input is unusable.
+#: Exit codes: 0 fitted, 1 the captures cannot determine the polynomial, 2 an input is unusable (the ``--out`` file
+#: included: an existing one is kept unless ``--force``; checked before the captures are read).
 EXIT_OK, EXIT_NO_FIT, EXIT_BAD_INPUT = 0, 1, 2
+#: A TOML table name as ``--section`` may give it: bare keys (letters, digits, ``_``, ``-``), dotted for a sub-table.
+_TOML_TABLE = re.compile(r"[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*")
+
+
+def _toml_table(value: str) -> str:
+    if not _TOML_TABLE.fullmatch(value):
+        raise argparse.ArgumentTypeError(f"must be a TOML table name (letters, digits, _ and -, parts joined by "
+                                         f"'.'), got {value!r}")
+    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,16 +53,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="valid measured depth (default: 0.7 3.5, thesis §3.2.2)")
     parser.add_argument("--depth-unit", type=float, default=0.001,
                         help="metres per unit of integer .npy depth (default: %(default)s)")
-    parser.add_argument("--section", default="depth_correction", help="TOML table name (default: %(default)s)")
-    parser.add_argument("-o", "--out", help="write the TOML snippet here (default: print it)")
+    parser.add_argument("--section", type=_toml_table, default="depth_correction",
+                        help="TOML table name (default: %(default)s)")
+    parser.add_argument("-o", "--out", help="write the TOML snippet here (default: print it); an existing file is "
+                                            "refused unless --force")
+    parser.add_argument("--force", action="store_true", help="replace the --out file if it exists")
 
 
 class _BadInput(Exception):
     pass
 
 
-def _frames_of(source: str, depth_unit_m: float):
-    """Depth frames (F, H, W) float metres of one capture."""
+def _check_out(path: Path, *, overwrite: bool) -> None:
+    """Refuse an ``--out`` the snippet could not be written to, before any capture is read."""
+    if path.is_dir():
+        raise _BadInput(f"--out {path} is a folder; name a file in it")
+    if not path.parent.is_dir():
+        raise _BadInput(f"--out {path}: the folder {path.parent} does not exist")
+    if path.exists() and not overwrite:
+        raise _BadInput(f"--out {path} already exists; choose another file, or --force replaces it")
+
+
+def _frames_of(source: str, depth_unit_m: float, notes: list[str]):
+    """Depth frames (F, H, W) float metres of one capture; a damaged recorded frame is left out with a note."""
     import numpy as np
 
     path = Path(source)
@@ -61,9 +86,20 @@ def _frames_of(source: str, depth_unit_m: float):
             with_reader = DepthReader(path)
         except (FileNotFoundError, ValueError) as exc:
             raise _BadInput(f"{source}: no readable depth stream ({exc})") from exc
-        frames = [with_reader.depth_m(i) for i in range(len(with_reader))]
+        from pupil_plugin.recording.problems import DecodeError
+
+        frames, damaged = [], []
+        for i in range(len(with_reader)):
+            try:
+                frames.append(with_reader.depth_m(i))
+            except DecodeError:
+                damaged.append(i)
+        if damaged:
+            notes.append(f"{source}: left out {len(damaged)} damaged depth frame(s) (record {damaged[0]}"
+                         + (" and others" if len(damaged) > 1 else "") + f"), kept {len(frames)}")
         if not frames:
-            raise _BadInput(f"{source}: the depth stream is empty")
+            raise _BadInput(f"{source}: the depth stream is empty" + (" once its damaged frames are left out"
+                                                                       if damaged else ""))
         return np.stack(frames)
     if path.suffix != ".npy" or not path.is_file():
         raise _BadInput(f"{source}: expected a recording folder or a .npy file")
@@ -83,7 +119,7 @@ def _frames_of(source: str, depth_unit_m: float):
 def _read_pairs(path: str):
     rows = []
     try:
-        with open(path, newline="") as fh:
+        with open(path, newline="", encoding="utf-8") as fh:
             for line_number, row in enumerate(csv.reader(fh), start=1):
                 if not row or not "".join(row).strip() or row[0].lstrip().startswith("#"):
                     continue
@@ -95,15 +131,21 @@ def _read_pairs(path: str):
                     raise _BadInput(f"{path}:{line_number}: not numbers: {row}") from None
                 if len(values) not in (2, 3):
                     raise _BadInput(f"{path}:{line_number}: expected true_m,measured_m[,std_m], got {row}")
+                if not all(math.isfinite(v) for v in values):
+                    raise _BadInput(f"{path}:{line_number}: not finite numbers: {row}")
+                if len(values) == 3 and values[2] < 0:
+                    raise _BadInput(f"{path}:{line_number}: std_m must be >= 0, got {row[2]}")
                 rows.append(values + [float("nan")] * (3 - len(values)))
     except OSError as exc:
         raise _BadInput(f"{path}: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise _BadInput(f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
     if not rows:
         raise _BadInput(f"{path}: no rows")
     return rows
 
 
-def _captures(args) -> list[list[float]]:
+def _captures(args, notes: list[str]) -> list[list[float]]:
     from pupil_plugin.core.depth_correction import wall_statistics
 
     rows = []
@@ -112,7 +154,7 @@ def _captures(args) -> list[list[float]]:
             true_m = float(distance)
         except ValueError:
             raise _BadInput(f"--wall {distance} {source}: the distance must be a number of metres") from None
-        stats = wall_statistics(_frames_of(source, args.depth_unit), roi_fraction=args.roi,
+        stats = wall_statistics(_frames_of(source, args.depth_unit, notes), roi_fraction=args.roi,
                                 min_m=args.range[0], max_m=args.range[1])
         if not stats:
             raise _BadInput(f"{source}: no valid depth in the central {args.roi:.0%} of the frames")
@@ -132,8 +174,11 @@ def run(args) -> int:
     if not 0 < args.roi <= 1 or not 0 <= args.range[0] < args.range[1] or not args.depth_unit > 0:
         print("fit-depth: --roi must be in (0, 1], --range MIN < MAX, --depth-unit > 0", file=sys.stderr)
         return EXIT_BAD_INPUT
+    notes: list[str] = []
     try:
-        rows = _read_pairs(args.pairs) if args.pairs else _captures(args)
+        if args.out:
+            _check_out(Path(args.out), overwrite=args.force)
+        rows = _read_pairs(args.pairs) if args.pairs else _captures(args, notes)
     except _BadInput as exc:
         print(f"fit-depth: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -146,6 +191,8 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"fit-depth: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    for note in notes:
+        print(f"fit-depth: note: {note}", file=sys.stderr)
     if not fit:
         print(f"fit-depth: {fit.reason}", file=sys.stderr)
         return EXIT_NO_FIT
@@ -165,7 +212,7 @@ def run(args) -> int:
             Path(args.out).write_text(snippet)
         except OSError as exc:
             print(f"fit-depth: cannot write {args.out}: {exc}", file=sys.stderr)
-            return EXIT_BAD_INPUT
+            return EXIT_NO_FIT
         print(f"wrote {args.out}")
         if args.section == "depth_correction":
             print("a replay config takes it pasted as it is, or named as [pipeline] depth_correction = \"<file>\"")

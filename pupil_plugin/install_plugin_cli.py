@@ -12,7 +12,11 @@ Everything goes in with ``--no-deps``: Pupil's own numpy (1.26), OpenCV (4.8), p
 second copy (the loader appends the folder to ``sys.path``, and the installer refuses a deps folder that holds one
 of them). Binary wheels are chosen for ``--python-version`` (3.11 by default, the bundle's) on this machine's
 platform. Settings folders: the bundle's ``~/pupil_capture_settings`` / ``~/pupil_player_settings``; from source
-``<pupil repo>/capture_settings`` / ``player_settings`` (pass it with ``--settings-dir``).
+``<pupil repo>/capture_settings`` / ``player_settings`` (pass it with ``--settings-dir``). Pupil creates that folder
+the first time it starts; one that does not exist is refused (Pupil would never look there).
+
+Exit codes: 0 installed (or removed, or printed with ``--dry-run``), 1 pip failed or the deps folder holds a copy of
+a package Pupil ships, 2 the settings folder does not exist or cannot take a ``plugins`` folder (nothing was run).
 """
 
 from __future__ import annotations
@@ -40,8 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--app", choices=sorted(_DEFAULT_DIRS), default="capture",
                         help="which Pupil application (default capture)")
     parser.add_argument("--settings-dir", type=Path, default=None,
-                        help="Pupil's settings folder (default ~/pupil_capture_settings or ~/pupil_player_settings; "
-                             "from source: <pupil repo>/capture_settings)")
+                        help="Pupil's settings folder, created when Pupil first starts (default "
+                             "~/pupil_capture_settings or ~/pupil_player_settings; from source: "
+                             "<pupil repo>/capture_settings)")
     parser.add_argument("--source", default=None,
                         help="what to install: a checkout of gaze-robot-control, a wheel or a requirement "
                              "(default: this checkout when run from one, else gaze-robot-control==<this version>)")
@@ -55,9 +60,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dry-run", action="store_true", help="print the commands, change nothing")
 
 
-def plugins_dir(app: str, settings_dir: Path | None) -> Path:
+def settings_folder(app: str, settings_dir: Path | None) -> Path:
+    """The settings folder: ``settings_dir``, or the bundle's default for ``app``."""
     base = settings_dir if settings_dir is not None else Path.home() / _DEFAULT_DIRS[app]
-    return Path(base).expanduser() / "plugins"
+    return Path(base).expanduser()
+
+
+def plugins_dir(app: str, settings_dir: Path | None) -> Path:
+    return settings_folder(app, settings_dir) / "plugins"
+
+
+def check_settings_folder(app: str, settings_dir: Path | None) -> Path:
+    """The plugins folder inside an existing settings folder.
+
+    Pupil creates its settings folder the first time it starts; a folder that does not exist is a wrong path (a
+    Pupil clone elsewhere, a typo), where Pupil would never look for the plugin.
+
+    Raises
+    ------
+    ValueError
+        The settings folder does not exist or is not a folder, or its ``plugins`` is not a folder.
+    """
+    settings = settings_folder(app, settings_dir)
+    if not settings.exists():
+        raise ValueError(f"the settings folder {settings} does not exist: start Pupil {app.capitalize()} once, or "
+                         "pass the folder it created with --settings-dir")
+    if not settings.is_dir():
+        raise ValueError(f"the settings folder {settings} is not a folder")
+    plugins = settings / "plugins"
+    if plugins.exists() and not plugins.is_dir():
+        raise ValueError(f"{plugins} is not a folder (Pupil loads plugins from the folder of that name)")
+    return plugins
 
 
 def default_source() -> str:
@@ -98,7 +131,11 @@ def _version_of(target: Path) -> str:
 
 
 def run(args) -> int:
-    plugins = plugins_dir(args.app, args.settings_dir)
+    try:
+        plugins = check_settings_folder(args.app, args.settings_dir)
+    except ValueError as exc:
+        print(f"install-plugin: {exc}", file=sys.stderr)
+        return 2
     target, loader = plugins / DEPS_DIR, plugins / LOADER_FILE
     if args.uninstall:
         for path in (loader, target):
@@ -112,7 +149,11 @@ def run(args) -> int:
     if args.dry_run:
         print(f"write {loader}")
         return 0
-    plugins.mkdir(parents=True, exist_ok=True)
+    try:
+        plugins.mkdir(exist_ok=True)  # the settings folder exists (checked): only plugins/ may be new
+    except OSError as exc:
+        print(f"install-plugin: cannot create {plugins}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     for command in commands:
         result = subprocess.run(command)
         if result.returncode != 0:

@@ -18,7 +18,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from importlib import resources
 
-from robot_daemon.jaco2_kinematics import MODELS
+from robot_daemon.jaco2_kinematics import MODELS, joint_limit_violation
 from robot_daemon.kinova import firmware
 from robot_daemon.kinova.kinova_arm import EthernetSettings
 from robot_daemon.safety_envelope import EnvelopeConfig, KeepOutBox, KeepOutCylinder
@@ -279,6 +279,12 @@ def _sim(data: Mapping, where: str) -> SimSettings:
         raise ConfigError(f"{where} time_scale must be in (0, {_MAX_TIME_SCALE:g}], got {settings.time_scale:g}")
     if any(not 0.0 <= f <= 6800.0 for f in settings.start_fingers):
         raise ConfigError(f"{where} start_fingers must lie in [0, 6800], got {list(settings.start_fingers)}")
+    if settings.start_q_deg is not None:
+        violation = joint_limit_violation([math.radians(q) for q in settings.start_q_deg],
+                                          model=MODELS[settings.model])
+        if violation:
+            raise ConfigError(f"{where} start_q_deg {list(settings.start_q_deg)} is outside the {settings.model} "
+                              f"joint limits: {violation}")
     return settings
 
 

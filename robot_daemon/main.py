@@ -8,8 +8,10 @@ or a bug; systemd restarts it), 2 for a bad command line or config (a restart wo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
+import os
 import signal
 import sys
 import time
@@ -96,6 +98,71 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def tls_problems(cfg) -> list[str]:
+    """The TLS files of ``cfg`` (a ``TransportConfig``) that do not load as PEM, as ``"field: path (why)"``.
+
+    Each is loaded with :mod:`ssl` the way a TLS stack must load it at start (CA bundle; certificate chain with
+    its key). Paths are resolved as Zenoh resolves them at start: as given, against the working directory.
+    """
+    import ssl
+
+    tls = cfg.tls
+    if tls is None:
+        return []
+    problems = []
+    if tls.root_ca_certificate is not None:
+        try:
+            ssl.SSLContext(ssl.PROTOCOL_TLS_CLIENT).load_verify_locations(cafile=tls.root_ca_certificate)
+        except (ssl.SSLError, OSError) as e:
+            problems.append(f"tls.root_ca_certificate: {os.path.abspath(tls.root_ca_certificate)} is not a PEM "
+                            f"certificate ({e})")
+    for side in ("listen", "connect"):
+        certificate, key = getattr(tls, f"{side}_certificate"), getattr(tls, f"{side}_private_key")
+        if certificate is None:
+            continue
+        try:  # an encrypted key would make ssl prompt on the terminal; Zenoh cannot use one either
+            ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(certificate, key, password=lambda: b"")
+        except (ssl.SSLError, OSError) as e:
+            problems.append(f"tls.{side}_certificate / tls.{side}_private_key: {os.path.abspath(certificate)} with "
+                            f"{os.path.abspath(key)} is not a PEM certificate and its unencrypted key ({e})")
+    return problems
+
+
+def library_problem(config: DaemonConfig) -> str:
+    """Why the Kinova backend could never load its vendor library ('' when it is a file, or the backend is sim)."""
+    path = config.kinova.library_path
+    if not config.robot.backend.startswith("kinova") or path is None or os.path.isfile(path):
+        return ""
+    what = "is a folder" if os.path.isdir(path) else "does not exist"
+    return (f"[kinova] library_path {path} {what} (relative paths are resolved against the config file's folder): "
+            "the daemon would start and retry 'library not found' forever")
+
+
+def _check_config(config_path: str, config: DaemonConfig) -> int:
+    """``--check-config``: what the daemon would find at start, resolved as it resolves it."""
+    problems = [f"cannot read {p}" for p in missing_files(config.zenoh)] or tls_problems(config.zenoh)
+    if library_problem(config):
+        problems.append(library_problem(config))
+    if not problems:
+        try:
+            to_zenoh_config(config.zenoh)
+        except ValueError as e:
+            problems.append(str(e))
+    if problems:
+        for problem in problems:
+            log.error("invalid configuration: %s: %s", config_path, problem)
+        return 2
+    print(f"{config_path}: ok (robot {config.robot.robot_id}, backend {config.robot.backend})")
+    tls = config.zenoh.tls
+    paths = [] if tls is None else [getattr(tls, f.name) for f in dataclasses.fields(tls)]
+    relative = [path for path in paths if isinstance(path, str) and not os.path.isabs(path)]
+    if relative:
+        # The daemon hands these paths to Zenoh as written; under the shipped systemd unit the working directory is /.
+        print(f"  note: TLS paths {', '.join(relative)} were read relative to the working directory {os.getcwd()}; "
+              "the daemon reads them relative to its own working directory (/ under systemd): use absolute paths")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     try:
@@ -117,18 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("invalid configuration: %s", e)
         return 2
     if args.check_config:
-        # What the daemon would find at start: the certificate, key and password files, and Zenoh's own checks.
-        missing = missing_files(config.zenoh)
-        if missing:
-            log.error("invalid configuration: %s: cannot read %s", args.config, "; ".join(missing))
-            return 2
-        try:
-            to_zenoh_config(config.zenoh)
-        except ValueError as e:
-            log.error("invalid configuration: %s: %s", args.config, e)
-            return 2
-        print(f"{args.config}: ok (robot {config.robot.robot_id}, backend {config.robot.backend})")
-        return 0
+        return _check_config(args.config, config)
 
     import zenoh
 

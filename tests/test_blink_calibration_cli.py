@@ -92,3 +92,83 @@ def test_failures_say_why(annotated, tmp_path, capsys):
     assert "version" in capsys.readouterr().err
     assert main(["calibrate-blinks", str(annotated), "--single-label", "beep", "--double-label", "beep2",
                  "--cues", "annotations", "--quiet"]) == 1
+
+
+# --- bad input: damaged recordings and unusable outputs ------------------------------------------------------------
+
+
+def _damage_notify(rec, *, undecodable: int):
+    """Replace the payload of record ``undecodable`` of notify.pldata with bytes that are not msgpack."""
+    import msgpack
+
+    path = rec / "notify.pldata"
+    records = list(msgpack.Unpacker(path.open("rb"), raw=False))
+    records[undecodable][1] = b"\xc1\xc1"  # 0xc1 is never used by msgpack
+    path.write_bytes(b"".join(msgpack.packb(r, use_bin_type=True) for r in records))
+
+
+def test_an_eye_frame_without_a_finite_time_is_left_out_with_a_note(tmp_path, capsys):
+    rec = _write_recording(tmp_path / "rec", cue_as="annotations")
+    times = np.load(rec / "eye0_timestamps.npy")
+    times[100] = np.nan
+    np.save(rec / "eye0_timestamps.npy", times)
+    assert main(["calibrate-blinks", str(rec), "-o", str(tmp_path / "p.json"), "--quiet"]) == 0
+    assert "eye0: left out 1 frame(s) whose timestamp in eye0_timestamps.npy is not a finite number" in \
+        capsys.readouterr().out
+    load_blink_profile(tmp_path / "p.json")
+
+
+def test_damaged_cue_records_are_passed_over_and_counted(tmp_path, capsys):
+    rec = tmp_path / "rec"
+    _write_recording(rec, cue_as="notifications", n_cues=7, seed=1)
+    _damage_notify(rec, undecodable=2)
+    assert main(["calibrate-blinks", str(rec), "-o", str(tmp_path / "p.json"), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "notify.pldata: passed over 1 undecodable records" in out and "6 cues" in out
+
+
+def test_cue_readers_count_what_they_pass_over():
+    from pupil_plugin.core.blink_profile import Cue, cues_from_annotations, cues_from_notifications
+    from pupil_plugin.recording.problems import DecodeError
+
+    class Damaged(list):
+        """A stream whose record 1 cannot be decoded, as PldataReader raises it."""
+
+        def __getitem__(self, i):
+            if i == 1:
+                raise DecodeError("notify.pldata record 1 is not msgpack")
+            return super().__getitem__(i)
+
+    notes = Damaged([{"subject": "gazerobot.cue", "action": "blink", "timestamp": 1.0}, {},
+                     {"subject": "gazerobot.cue", "action": ["blink"], "timestamp": 2.0},
+                     {"subject": "gazerobot.cue", "action": "wink", "timestamp": 3.0},
+                     {"subject": "gazerobot.cue", "action": "double_blink", "timestamp": float("nan")},
+                     {"subject": "gazerobot.cue", "action": "double_blink", "timestamp": 4.0}, 7])
+    cues = cues_from_notifications(notes)
+    assert cues == [Cue(1.0, "blink"), Cue(4.0, "double_blink")]
+    assert cues.skipped == {"undecodable records": 1, "cues with an action that is not text": 1,
+                            "cues with an action other than blink or double_blink": 1,
+                            "cues without a finite timestamp": 1, "records that are not datum dicts": 1}
+    annotations = Damaged([{"label": "blink", "timestamp": 2.0}, {}, {"label": ["blink"], "timestamp": 3.0},
+                           {"label": "other", "timestamp": 4.0}])
+    cues = cues_from_annotations(annotations)
+    assert cues == [Cue(2.0, "blink")]
+    assert cues.skipped == {"undecodable records": 1, "annotations with a label that is not text": 1}
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_the_work(annotated, tmp_path, capsys):
+    assert main(["calibrate-blinks", str(annotated), "-o", str(tmp_path), "--quiet"]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    assert main(["calibrate-blinks", str(annotated), "-o", str(tmp_path / "nodir" / "p.json"), "--quiet"]) == 2
+    assert "does not exist" in capsys.readouterr().err and not (tmp_path / "nodir").exists()
+
+
+def test_an_existing_profile_is_kept_unless_force(annotated, tmp_path, capsys):
+    out = tmp_path / "alice.json"
+    out.write_text("precious")
+    assert main(["calibrate-blinks", str(annotated), "-o", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "already exists" in err and "--force" in err and out.read_text() == "precious"
+    assert main(["calibrate-blinks", str(annotated), "-o", str(out), "--force", "--quiet"]) == 0
+    load_blink_profile(out)
+    assert [p.name for p in tmp_path.iterdir()] == ["alice.json"]  # no partial file left beside it

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 import subprocess
 import sys
 
@@ -257,3 +258,26 @@ def test_console_script_module_runs(tmp_path):
     result = subprocess.run([sys.executable, "-m", "robot_daemon.main", "--print-default-config"],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and result.stdout == default_config_text()
+
+
+def test_a_start_pose_outside_the_joint_limits_names_the_file_and_the_key(tmp_path, capsys):
+    config = tmp_path / "daemon.toml"
+    config.write_text("[sim]\nstart_q_deg = [1, 2, 3, 4, 5, 6]\n")
+    with pytest.raises(ConfigError, match=r"daemon\.toml: \[sim\] start_q_deg .* joint 2 at 2\.0° is below"):
+        load_config(config)
+    assert main(["--config", str(config), "--check-config"]) == 2
+    assert f"{config}: [sim] start_q_deg [1.0, 2.0, 3.0, 4.0, 5.0, 6.0] is outside the j2n6s300 joint limits" in \
+        capsys.readouterr().err
+
+
+def test_check_config_says_when_the_kinova_library_is_not_a_file(tmp_path, capsys):
+    config = tmp_path / "daemon.toml"
+    for library, says in (("lib/missing.so", "does not exist"), (".", "is a folder")):
+        config.write_text(f'[robot]\nbackend = "kinova-usb"\n[kinova]\nlibrary_path = "{library}"\n')
+        assert main(["--config", str(config), "--check-config"]) == 2
+        err = capsys.readouterr().err
+        resolved = os.path.normpath(tmp_path / library)  # against the config file's folder, as the start does
+        assert f"[kinova] library_path {resolved} {says}" in err and "library not found" in err
+    (tmp_path / "USBCommandLayerUbuntu.so").write_bytes(b"")
+    config.write_text('[robot]\nbackend = "kinova-usb"\n[kinova]\nlibrary_path = "USBCommandLayerUbuntu.so"\n')
+    assert main(["--config", str(config), "--check-config"]) == 0

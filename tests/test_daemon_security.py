@@ -91,3 +91,38 @@ def test_only_the_tracker_identity_drives_the_daemon_under_mtls_and_acl(tmp_path
                     intruder.wait_state(lambda s: True, timeout_s=1.0)
             _, status = tracker.status()
             assert status["accepted_goals"] == 1 and status["refusals"] == {"workspace": 1}
+
+
+def test_check_config_loads_the_certificates_as_the_start_would(tmp_path, certs, capsys):
+    from robot_daemon.main import main
+
+    config = tmp_path / "daemon.toml"
+    config.write_text(example_text("daemon_mtls_acl.toml", free_port(), certs))
+    assert main(["--config", str(config), "--check-config"]) == 0
+    assert "ok (robot" in capsys.readouterr().out
+    # Files that exist and can be read but are not PEM: Zenoh would refuse them at start.
+    junk = tmp_path / "junk.pem"
+    junk.write_bytes(b"\x00\x01 not a certificate\n")
+    for field in ("root_ca_certificate", "listen_certificate", "listen_private_key"):
+        value = tomllib.loads(config.read_text())["zenoh"]["tls"][field]
+        broken = tmp_path / f"broken_{field}.toml"
+        broken.write_text(config.read_text().replace(f'{field} = "{value}"', f'{field} = "{junk}"'))
+        assert main(["--config", str(broken), "--check-config"]) == 2
+        err = capsys.readouterr().err
+        assert f"tls.{field}" in err and str(junk) in err and "is not a PEM certificate" in err, err
+
+
+def test_check_config_reads_relative_tls_paths_from_the_working_directory(tmp_path, certs, capsys, monkeypatch):
+    # Zenoh opens the paths as written, against the daemon's working directory (not the config file's folder).
+    config = tmp_path / "conf" / "daemon.toml"
+    config.parent.mkdir()
+    config.write_text(example_text("daemon_mtls_acl.toml", free_port(), certs).replace(f"{certs}/", ""))
+    from robot_daemon.main import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["--config", str(config), "--check-config"]) == 2
+    assert "cannot read tls.root_ca_certificate: ca.pem" in capsys.readouterr().err
+    monkeypatch.chdir(certs)
+    assert main(["--config", str(config), "--check-config"]) == 0
+    out = capsys.readouterr().out
+    assert f"relative to the working directory {certs}" in out and "(/ under systemd)" in out

@@ -100,3 +100,22 @@ def test_the_demo_sends_both_pick_and_place_goals_and_the_arm_reaches_them(tmp_p
     assert all(r["position_error_m"] < 0.02 for r in tables["goal_accuracy"]["rows"])
     assert (out_dir / "replay" / "pick-and-place" / "gazerobot_goal.pldata").is_file()
     assert "tracker demo-pick-and-place is alive" in (out_dir / "daemon.log").read_text()
+
+
+@pytest.mark.parametrize("option, value, says", [
+    ("--arm-time-scale", "1000", "time_scale must be in (0, 100]"), ("--arm-time-scale", "nan", "finite"),
+    ("--arm-time-scale", "0", "time_scale must be in"), ("--seed", "-1", "must be in [0, 2**63 - 1]"),
+    ("--world-fps", "1e-6", "must be in"),
+])
+def test_options_the_chain_cannot_run_with_are_refused_at_parse_time(tmp_path, capsys, option, value, says):
+    with pytest.raises(SystemExit) as exc:
+        main(["demo", "--out", str(tmp_path / "demo"), option, value])
+    assert exc.value.code == 2
+    assert f"argument {option}: " in (err := capsys.readouterr().err) and says in err
+    assert not (tmp_path / "demo").exists()
+
+
+def test_an_out_folder_that_cannot_be_created_is_refused(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    assert main(["demo", "--out", str(tmp_path / "afile" / "sub")]) == demo_cli.EXIT_BAD_INPUT
+    assert "--out: cannot create" in capsys.readouterr().err

@@ -97,3 +97,31 @@ def test_the_closing_advice_matches_what_pupil_does(tmp_path, capsys, monkeypatc
     # no per-eye detector list to switch anything on in
     assert "detector list" not in advice
     assert ("Each eye window runs 'Gaze Robot eye openness' by itself" in advice) == (app == "capture")
+
+
+def test_a_settings_folder_that_does_not_exist_is_refused(tmp_path, capsys):
+    missing = tmp_path / "pupil" / "capture_settings"
+    for extra in ([], ["--dry-run"]):
+        assert main(["install-plugin", "--settings-dir", str(missing), "--no-deps", "--offline", *extra]) == 2
+        err = capsys.readouterr().err
+        assert f"{missing} does not exist: start Pupil Capture once" in err
+    assert not (tmp_path / "pupil").exists()
+    (tmp_path / "afile").write_text("x")
+    assert main(["install-plugin", "--settings-dir", str(tmp_path / "afile"), "--no-deps", "--offline"]) == 2
+    assert "is not a folder" in capsys.readouterr().err
+    (tmp_path / "settings").mkdir()
+    (tmp_path / "settings" / "plugins").write_text("x")
+    assert main(["install-plugin", "--settings-dir", str(tmp_path / "settings"), "--no-deps", "--offline"]) == 2
+    assert "plugins is not a folder" in capsys.readouterr().err
+
+
+def test_the_default_folder_works_once_pupil_has_started(tmp_path, capsys, monkeypatch):
+    import pupil_plugin.install_plugin_cli as cli
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setattr(cli.subprocess, "run", lambda command: subprocess.CompletedProcess(command, 0))
+    assert main(["install-plugin", "--app", "player", "--no-deps", "--offline"]) == 2
+    assert "pupil_player_settings does not exist: start Pupil Player once" in capsys.readouterr().err
+    (tmp_path / "pupil_player_settings").mkdir()  # what Pupil Player creates at its first start
+    assert main(["install-plugin", "--app", "player", "--no-deps", "--offline"]) == 0
+    assert (tmp_path / "pupil_player_settings" / "plugins" / LOADER_FILE).is_file()

@@ -82,3 +82,37 @@ def test_bad_arguments_exit_with_usage_error(argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["simulate", *argv])
     assert exc.value.code == 2
+
+
+@pytest.mark.parametrize("option, value", [
+    ("--gaze-noise-deg", "inf"), ("--gaze-noise-deg", "nan"), ("--gaze-noise-deg", "90"),
+    ("--world-fps", "1e-6"), ("--world-fps", "inf"), ("--seed", str(2**63)), ("--seed", "1.5"),
+    ("--duration", "1e-9"), ("--duration", "nan"), ("--duration", "1e9"),
+])
+def test_out_of_range_options_are_refused_naming_the_option(tmp_path, capsys, option, value):
+    out = tmp_path / "rec"
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", "--scenario", "pick-and-place", str(out), *QUICK, option, value])
+    assert exc.value.code == 2 and f"argument {option}: must be" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_the_bounds_themselves_are_accepted():
+    assert simulate_cli.seed_number(str(2**63 - 1)) == 2**63 - 1
+    assert simulate_cli.bounded_number(*simulate_cli.WORLD_FPS_RANGE)("0.5") == 0.5
+
+
+@pytest.mark.parametrize("existed", [False, True])
+def test_a_failed_recording_leaves_nothing_behind(tmp_path, capsys, monkeypatch, existed):
+    from pupil_plugin.recording import video
+
+    def refuse(self, *args, **kwargs):  # what OpenCV does when it cannot open a writer
+        raise RuntimeError(f"OpenCV could not open an mp4v writer for {self.path}")
+
+    monkeypatch.setattr(video.VideoWriter, "write", refuse)
+    out = tmp_path / "rec"
+    if existed:
+        out.mkdir()
+    assert main(["simulate", "--scenario", "pick-and-place", str(out), *QUICK]) == 1
+    assert "could not open an mp4v writer" in capsys.readouterr().err
+    assert (out.exists() and list(out.iterdir()) == []) if existed else not out.exists()

@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+from collections import Counter
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -28,6 +30,7 @@ from pupil_plugin.core.blink_detector import Blink, BlinkDetector, BlinkParams
 from pupil_plugin.core.command_gate import GateParams
 from pupil_plugin.core.eye_openness import OpennessParams, OpennessSample, refilter_openness
 from pupil_plugin.core.fixation_detector import FixationParams
+from pupil_plugin.recording.problems import DecodeError
 
 __all__ = [
     "PROFILE_FORMAT",
@@ -36,10 +39,12 @@ __all__ = [
     "BlinkProfile",
     "profile_to_dict",
     "profile_from_dict",
+    "check_profile_destination",
     "save_blink_profile",
     "load_blink_profile",
     "Cue",
     "CUE_KINDS",
+    "CueList",
     "cues_from_annotations",
     "cues_from_notifications",
     "CueResult",
@@ -114,9 +119,36 @@ def profile_from_dict(data: Mapping) -> BlinkProfile:
     return BlinkProfile(**kwargs)
 
 
-def save_blink_profile(profile: BlinkProfile, path) -> Path:
+def check_profile_destination(path, *, overwrite: bool = False) -> Path:
+    """``path`` as a place a profile can be written: raises :class:`ProfileError` naming what is wrong.
+
+    Refused: a folder, a file whose folder does not exist (or is not a writable folder), and an existing file
+    unless ``overwrite`` (a profile fitted from a long calibration session is not replaced by accident).
+    """
     path = Path(path)
-    path.write_text(json.dumps(profile_to_dict(profile), indent=2) + "\n", encoding="utf-8")
+    if path.is_dir():
+        raise ProfileError(f"cannot write the blink profile to {path}: it is a folder; name a file in it")
+    folder = path.parent
+    if not folder.is_dir():
+        raise ProfileError(f"cannot write the blink profile {path}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ProfileError(f"cannot write the blink profile {path}: the folder {folder} is not writable")
+    if path.exists() and not overwrite:
+        raise ProfileError(f"{path} already exists; choose another file or allow overwriting it")
+    return path
+
+
+def save_blink_profile(profile: BlinkProfile, path, *, overwrite: bool = False) -> Path:
+    """Write ``profile`` as JSON; raises :class:`ProfileError` (see :func:`check_profile_destination`, or the
+    write failed). The file is replaced whole (written beside it, then renamed): a failed write keeps the old one."""
+    path = check_profile_destination(path, overwrite=overwrite)
+    partial = path.with_name(f".{path.name}.partial")
+    try:
+        partial.write_text(json.dumps(profile_to_dict(profile), indent=2) + "\n", encoding="utf-8")
+        os.replace(partial, path)
+    except OSError as exc:
+        partial.unlink(missing_ok=True)
+        raise ProfileError(f"cannot write the blink profile {path}: {exc.strerror or exc}") from exc
     return path
 
 
@@ -150,39 +182,84 @@ class Cue:
             raise ValueError(f"cue time must be finite, got {self.t_pupil_s!r}")
 
 
-def _cue_time(datum: Mapping) -> float | None:
+class CueList(list):
+    """Cues in time order, and ``skipped``: how many records were passed over, by reason (``{reason: count}``).
+
+    A plain list otherwise (compares equal to a list of the same cues).
+    """
+
+    def __init__(self, cues: Iterable[Cue] = (), skipped: Mapping[str, int] | None = None):
+        super().__init__(sorted(cues, key=lambda c: c.t_pupil_s))
+        self.skipped: dict[str, int] = dict(skipped or {})
+
+    def skipped_text(self) -> str:
+        """``"2 undecodable records, 1 cue with an action that is not text"`` ('' when nothing was skipped)."""
+        return ", ".join(f"{n} {reason}" for reason, n in self.skipped.items())
+
+
+def _datums(records: Iterable, skipped: Counter) -> Iterator:
+    """Each record of ``records``; one that cannot be decoded (a damaged file) is counted and passed over."""
+    if not isinstance(records, Sequence):  # plain iterables (lists of dicts, generators) cannot be damaged
+        yield from records
+        return
+    for i in range(len(records)):  # by index: an iterator stops at the first error, an index goes on after it
+        try:
+            yield records[i]
+        except DecodeError:
+            skipped["undecodable records"] += 1
+
+
+def _cue_time(datum: Mapping, skipped: Counter) -> float | None:
     t = datum.get("timestamp")
-    return float(t) if isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t) else None
+    if isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t):
+        return float(t)
+    skipped["cues without a finite timestamp"] += 1
+    return None
 
 
-def cues_from_annotations(annotations: Iterable[Mapping], *, labels: Mapping[str, str] | None = None) -> list[Cue]:
+def cues_from_annotations(annotations: Iterable[Mapping], *, labels: Mapping[str, str] | None = None) -> CueList:
     """Cues from Pupil annotation datums (``annotation.pldata``: ``label``, ``timestamp``).
 
     ``labels`` maps annotation labels to cue kinds; default ``{"blink": "blink", "double_blink": "double_blink"}``.
-    Other labels and unreadable datums are skipped.
+    Other labels are passed over; undecodable records (``annotations`` a ``PldataReader``), datums that are not
+    dicts, labels that are not text and cues without a finite time are passed over and counted in ``skipped``.
     """
     labels = dict(labels) if labels is not None else {kind: kind for kind in CUE_KINDS}
-    cues = []
-    for datum in annotations:
+    cues, skipped = [], Counter()
+    for datum in _datums(annotations, skipped):
         if not isinstance(datum, Mapping):
+            skipped["records that are not datum dicts"] += 1
             continue
-        kind, t = labels.get(datum.get("label")), _cue_time(datum)
-        if kind is not None and t is not None:
+        label = datum.get("label")
+        if not isinstance(label, str):
+            skipped["annotations with a label that is not text"] += 1
+            continue
+        kind = labels.get(label)
+        if kind is not None and (t := _cue_time(datum, skipped)) is not None:
             cues.append(Cue(t, kind))
-    return sorted(cues, key=lambda c: c.t_pupil_s)
+    return CueList(cues, skipped)
 
 
-def cues_from_notifications(notifications: Iterable[Mapping], *, subject: str = "gazerobot.cue") -> list[Cue]:
+def cues_from_notifications(notifications: Iterable[Mapping], *, subject: str = "gazerobot.cue") -> CueList:
     """Cues from recorded notifications (``notify.pldata``): ``subject``, ``timestamp`` and the cue kind in
-    ``action`` (as the simulator records its cues) or ``kind``; notifications of other kinds are skipped."""
-    cues = []
-    for datum in notifications:
-        if not isinstance(datum, Mapping) or datum.get("subject") != subject:
+    ``action`` (as the simulator records its cues) or ``kind``; notifications of other subjects are passed over.
+    Undecodable records, cue notifications whose kind is not text or not a cue kind, and cues without a finite
+    time are passed over and counted in ``skipped``."""
+    cues, skipped = [], Counter()
+    for datum in _datums(notifications, skipped):
+        if not isinstance(datum, Mapping):
+            skipped["records that are not datum dicts"] += 1
             continue
-        kind, t = datum.get("action", datum.get("kind")), _cue_time(datum)
-        if kind in CUE_KINDS and t is not None:
+        if datum.get("subject") != subject:
+            continue
+        kind = datum.get("action", datum.get("kind"))
+        if not isinstance(kind, str):
+            skipped["cues with an action that is not text"] += 1
+        elif kind not in CUE_KINDS:
+            skipped[f"cues with an action other than {' or '.join(CUE_KINDS)}"] += 1
+        elif (t := _cue_time(datum, skipped)) is not None:
             cues.append(Cue(t, kind))
-    return sorted(cues, key=lambda c: c.t_pupil_s)
+    return CueList(cues, skipped)
 
 
 # --- fitting ----------------------------------------------------------------------------------------------------

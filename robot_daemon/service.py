@@ -264,7 +264,8 @@ class Controller:
         elif self._mode is ArmMode.STOPPED:
             self._detail = self._stop_reason or snapshot.detail
         else:
-            self._detail = ""
+            # A reconnect leaves the arm idle (the fresh worker erased its FIFO): the detail says it recovered.
+            self._detail = self._stop_reason if self._mode is ArmMode.IDLE else ""
 
     def _fault(self, problem: str, now_s: float) -> None:
         """Any arm failure: stop it as well as one can, refuse everything until it reconnects."""
@@ -407,8 +408,12 @@ class Controller:
         what = f"command {command.sequence} ({command.kind.value})"
         if command.kind is not CommandKind.STOP:  # stopping is always allowed: it is what every fault does
             gate = self._gate(what, command.tracker_id, usable=usable)
-            if not gate and command.kind in _FINGERS and self._mode is ArmMode.HOMING:
-                gate = "busy", f"{what}: the arm is homing; the gripper moves once it is home"
+            # On the Jaco² a finger command replaces the trajectory FIFO with one point where the arm is, so
+            # during a goal the arm would halt for the fingers and the goal be re-sent behind them.
+            if not gate and command.kind in _FINGERS and self._mode in (ArmMode.HOMING, ArmMode.MOVING):
+                gate = "busy", (f"{what}: the arm is homing; the gripper moves once it is home"
+                                if self._mode is ArmMode.HOMING else
+                                f"{what}: the arm is moving to a goal; the gripper moves once it stands")
             if gate:
                 return self._refuse(*gate, **ids)
         verdict, self._envelope = check_command(command, self._envelope, self._config.safety,

@@ -18,10 +18,12 @@ ranges are clamped into them, as ``KinovaArm`` sends them.
 
 ``home()`` is a joint-space move to the model's home angles (as the arm's Home is), ``stop()`` brakes at
 the active accelerations, fingers move at about 1.2 s for full travel. ``inject_fault`` makes the arm
-misbehave the ways a daemon must survive: ``"usb"`` (link lost: the arm halts and every snapshot reports
-``healthy=False``; commands are accepted and ignored, as the vendor setters report success without an
-arm), ``"timeout"`` (every call raises ``ArmTimeout``, like a hung worker), ``"init"`` (``connect`` raises
-``ArmInitError``).
+misbehave the ways a daemon must survive: ``"usb"`` (link lost: every snapshot reports ``healthy=False``;
+the arm's own controller goes on with the motion it has, as the firmware executes its trajectory FIFO without a
+host; commands are accepted and ignored, as the vendor setters report success without an arm; ``connect``
+raises ``ArmInitError``, no arm being found), ``"timeout"`` (every call raises ``ArmTimeout``, like a hung
+worker), ``"init"`` (``connect`` raises ``ArmInitError``). ``connect`` stops whatever motion is left and reports
+``IDLE``, as a fresh ``InitAPI`` + ``EraseAllTrajectories`` does on the arm.
 """
 
 from __future__ import annotations
@@ -158,6 +160,12 @@ class SimArm:
         self._check_timeout("connect")
         if self._fault == "init":
             raise ArmInitError("simulated initialisation failure", function="connect")
+        if self._fault == "usb":
+            raise ArmInitError("simulated USB link lost: no arm found", function="connect")
+        if self._t_sim is not None:  # a reconnect: the fresh worker erases the FIFO where the arm is
+            self._halt()
+            self._goal = None
+            self._set_status(MotionStatus.IDLE)
         self._connected = True
 
     def close(self) -> None:
@@ -230,10 +238,6 @@ class SimArm:
         """Start misbehaving as ``kind`` (one of ``FAULTS``), or behave again with ``None``."""
         if kind is not None and kind not in FAULTS:
             raise ValueError(f"unknown fault {kind!r}; known: {FAULTS}")
-        if kind == "usb":
-            self._halt()
-            if self._status in (MotionStatus.MOVING, MotionStatus.HOMING):
-                self._set_status(MotionStatus.STOPPED)
         self._fault = kind
 
     @property
@@ -294,7 +298,7 @@ class SimArm:
         return self._mode == "hold" and np.array_equal(self._fingers, self._finger_goal)
 
     def _advance_to(self, t_s: float) -> None:
-        if self._t_sim is None or self._fault == "usb" or self._is_still():
+        if self._t_sim is None or self._is_still():
             self._t_sim = t_s
             return
         while self._t_sim + _DT <= t_s + 1e-9:
@@ -367,7 +371,8 @@ class SimArm:
 
         self._qdot = (q_next - self._q) / _DT
         self._q = q_next
-        self._T_base_tool = result.T_base_tool
+        # An accepted near miss (IKFailure) carries no pose: the arm is where its joints put it.
+        self._T_base_tool = result.T_base_tool if result else kin.forward(q_next, model=self._model)
         self._cart = candidate
         if self._mode == "goal":
             goal = self._goal

@@ -298,6 +298,20 @@ def test_commands_stop_home_and_gripper():
     assert controller.status()["accepted_commands"] == 4
 
 
+def test_a_gripper_command_while_the_arm_moves_to_a_goal_is_refused_busy():
+    # On the Jaco² a finger command replaces the trajectory FIFO with one point where the arm is: the arm would halt
+    # mid-goal for the fingers.
+    controller, arm, clock = started(safety={"min_command_interval_s": 0.0})
+    run(controller, clock, CycleInput(goal=goal(clock, 1)))
+    out = run(controller, clock, CycleInput(commands=(command(clock, 1, CommandKind.GRIPPER_CLOSE),)))
+    assert out.state.mode is ArmMode.MOVING
+    assert [r.check for r in out.refusals] == ["busy"] and "moving to a goal" in out.refusals[0].reason
+    assert "set_fingers" not in arm.names()
+    until(controller, clock, lambda o: o.state.mode is not ArmMode.MOVING)  # arrived or stopped short: standing
+    out = run(controller, clock, CycleInput(commands=(command(clock, 1, CommandKind.GRIPPER_CLOSE),)))
+    assert out.refusals == () and arm.calls[-1] == ("set_fingers", (6800.0, 6800.0, 6800.0))
+
+
 def test_a_stop_needs_no_live_tracker_but_home_does():
     controller, arm, clock = make()
     run(controller, clock)
@@ -420,7 +434,9 @@ def test_link_loss_faults_stops_refuses_and_recovers_with_backoff():
     assert controller.status()["faults"] == 1
     arm.arm.inject_fault(None)
     out = until(controller, clock, lambda o: o.ready, max_cycles=300)
-    assert out.state.mode is ArmMode.STOPPED and out.state.detail == "recovered from a fault"
+    # As on the Jaco² (a fresh worker erases the FIFO): standing, idle, and the detail says why.
+    assert out.state.mode is ArmMode.IDLE and out.state.detail == "recovered from a fault"
+    assert not out.state.goal_reached
     assert run(controller, clock, CycleInput(goal=goal(clock, 3))).refusals == ()
     assert arm.moves[-1][1] == TARGET
 

@@ -119,6 +119,7 @@ def test_malformed_payloads_and_replays_are_refused_and_counted(tracker):
 
 
 def test_commands_gripper_home_and_stop(tracker):
+    tracker.wait_standing(timeout_s=30)  # a gripper command during an earlier test's goal is refused (busy)
     tracker.send_command(CommandKind.GRIPPER_CLOSE)
     tracker.wait_state(lambda s: s.fingers == (6800.0, 6800.0, 6800.0))
     tracker.send_command(CommandKind.GRIPPER_OPEN)

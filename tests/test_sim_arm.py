@@ -385,22 +385,55 @@ def test_clock_makes_a_command_take_effect_when_it_was_given():
     assert moved_without > 0.1
 
 
+def test_a_cycle_whose_solve_just_misses_its_tolerance_moves_on(monkeypatch):
+    # An ill-conditioned wrist can end a cycle's solve as an IKFailure within 0.1 mm / 0.06° of the point: the arm
+    # moves on to that configuration (it used to raise AttributeError out of poll, which ended the daemon).
+    exact = kin.inverse
+    near_misses = []
+
+    def inverse_that_just_misses(T, seed, **kwargs):
+        result = exact(T, seed, **kwargs)
+        if result and len(near_misses) < 5:
+            near_misses.append(result)
+            return kin.IKFailure("not converged (test)", result.q_rad, 5e-5, math.radians(0.03), 20)
+        return result
+
+    monkeypatch.setattr(kin, "inverse", inverse_that_just_misses)
+    arm = connected_arm()
+    target = HOME_P + np.array([0.05, 0.0, 0.0])
+    arm.move_to(target, HOME_Q, SLOW)
+    snapshots = run(arm, 0.0, 3.0, until=lambda s: s.status is MotionStatus.REACHED)
+    assert len(near_misses) == 5
+    assert snapshots[-1].status is MotionStatus.REACHED
+    # During the near misses the reported pose is the forward kinematics of the joints it moved to.
+    q = np.array(snapshots[2].joint_angles_rad)
+    assert np.allclose(snapshots[2].position_m, kin.forward(q, model=MODEL)[:3, 3], atol=1e-12)
+
+
 # --- faults -------------------------------------------------------------------------------------------------
 
 
-def test_usb_fault_reports_unhealthy_and_halts_the_arm():
+def test_usb_fault_reports_unhealthy_while_the_firmware_goes_on_until_a_reconnect_stops_it():
     arm = connected_arm()
-    arm.move_to(HOME_P + np.array([0.0, -0.3, 0.0]), HOME_Q, FAST)
+    target = HOME_P + np.array([0.0, -0.3, 0.0])
+    arm.move_to(target, HOME_Q, FAST)
     run(arm, 0.0, 0.5)
     arm.inject_fault("usb")
     snapshots = run(arm, 0.5, 0.5)
     assert all(not s.healthy and "USB" in s.detail for s in snapshots)
-    assert all(s.position_m == snapshots[0].position_m for s in snapshots)
-    assert snapshots[-1].status == MotionStatus.STOPPED
-    arm.move_to(HOME_P, HOME_Q, FAST)  # accepted and ignored, like the vendor setters without an arm
-    assert run(arm, 1.0, 0.5)[-1].position_m == snapshots[0].position_m
+    # Without a host the arm's controller executes what it has: still moving towards the goal.
+    travelled = positions(snapshots)
+    assert np.linalg.norm(travelled[-1] - travelled[0]) > 0.05
+    assert np.linalg.norm(travelled[-1] - target) < np.linalg.norm(travelled[0] - target)
+    arm.stop()  # accepted and ignored, like the vendor setters without an arm
+    assert run(arm, 1.0, 0.1)[-1].status == MotionStatus.MOVING
+    with pytest.raises(ArmInitError, match="USB"):
+        arm.connect()  # no arm to find
     arm.inject_fault(None)
-    assert arm.poll(2.0).healthy
+    arm.connect()  # the fresh InitAPI + EraseAllTrajectories: stopped where it is
+    after = run(arm, 1.1, 0.3)
+    assert after[0].healthy and after[0].status == MotionStatus.IDLE and after[0].detail == ""
+    assert all(s.position_m == after[0].position_m for s in after)
 
 
 def test_timeout_and_init_faults_raise_the_arm_errors():

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from pupil_plugin import pupil_datums as datums
-from pupil_plugin.core.eye_events import openness_from_eye_frames
+from pupil_plugin.core.eye_events import openness_from_eye_frames, pupil_sample_from_pupil
 from pupil_plugin.core.eye_openness import OpennessParams, OpennessSample
 from pupil_plugin.core.pipeline import Pipeline, PipelineOutput, WorldFrame
 from pupil_plugin.recording import DecodeError, PldataWriter, PupilRecording, RecordingError
@@ -418,17 +418,40 @@ class ReplayInputs:
         video, timer = self.eye_videos[eye_id], self.timer
         tick = time.perf_counter()
         reader, indices = self.pupil_records[eye_id]
-        pupil = _decoded(reader, indices)
-        if not pupil:
+        decoded = _decoded(reader, indices)
+        if not decoded:
             self.note(f"pupil.pldata: none of the {len(indices)} pupil datums of eye {eye_id} can be decoded — "
                       f"eye{eye_id}.mp4 cannot be measured, no openness for eye {eye_id}")
             return
-        frames = ((t, image) for _, t, image in video.gray_frames(threads=self.video_threads))
-        for sample in openness_from_eye_frames(frames, pupil, eye_id=eye_id, params=self.openness_params):
+        pupil, last_reason = [], "could not be decoded"
+        for datum in decoded:
+            sample = pupil_sample_from_pupil(datum)
+            if sample and sample.eye_id == eye_id:
+                pupil.append(datum)
+            else:
+                last_reason = sample.reason if not sample else f"its id is {sample.eye_id}, its topic eye {eye_id}"
+        if len(pupil) < len(indices):
+            self.note(f"pupil.pldata: {len(indices) - len(pupil)} of the {len(indices)} pupil datums of eye {eye_id} "
+                      f"gave no openness sample (last: {last_reason}); eye{eye_id}.mp4 frames without a usable "
+                      f"datum count as 'pupil not detected'")
+        frames_without_time = 0
+
+        def frames():
+            nonlocal frames_without_time
+            for _, t, image in video.gray_frames(threads=self.video_threads):
+                if np.isfinite(t):
+                    yield t, image
+                else:  # a damaged timestamps file: such a frame cannot be placed in time
+                    frames_without_time += 1
+
+        for sample in openness_from_eye_frames(frames(), pupil, eye_id=eye_id, params=self.openness_params):
             timer.add(f"eye{eye_id} video + openness", tick)
             if sample:
                 yield sample.t_pupil_s, OPENNESS, sample
             tick = time.perf_counter()
+        if frames_without_time:
+            self.note(f"eye{eye_id}_timestamps.npy: {frames_without_time} eye{eye_id} frames have no finite timestamp "
+                      f"and were skipped")
 
     def close(self) -> None:
         if self._decoder is not None:
@@ -509,8 +532,8 @@ def _open_part(inputs: ReplayInputs, file_name: str, opener, consequence: str):
         return None
     if hasattr(part, "close"):
         inputs._closers.append(part.close)
-    for damage in part.damage:
-        inputs.note(f"{damage} (what it holds up to there is used)")
+    for damage in part.damage:  # a byte offset: the file is cut off or garbled from there on
+        inputs.note(f"{damage} (what it holds up to there is used)" if damage.byte_offset is not None else str(damage))
     return part
 
 
@@ -527,6 +550,9 @@ def _open_world(inputs: ReplayInputs) -> None:
         inputs.note(f"depth.pldata: missing — {no_depth}")
     else:
         inputs.depth = _open_part(inputs, "depth.pldata", rec.depth, no_depth)
+        if inputs.depth is not None and inputs.depth.frame_size is None:  # 0 bytes, or garbage from the start
+            inputs.note(f"depth.pldata: holds no readable depth frame — {no_depth}")
+            inputs.depth = None
 
 
 def _open_gaze(inputs: ReplayInputs) -> None:

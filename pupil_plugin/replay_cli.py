@@ -9,24 +9,30 @@ daemon over Zenoh, paced as recorded and re-stamped with the current time (``pup
 ``docs/replay.md`` has the details.
 
 Exit codes: 0 done; 1 the recording replayed but publishing failed (daemon unreachable, a goal refused, or a goal
-neither reached nor superseded by a later one in time); 2 the recording, the config or an option is unusable.
+neither reached nor superseded by a later one in time) or the outputs could not be written after all (a full disk);
+2 the recording, the config or an option is unusable (``--out`` included: it must be creatable and writable), found
+before any work.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
+import tempfile
 from pathlib import Path
 
-EXIT_OK, EXIT_PUBLISH_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_PUBLISH_FAILED = EXIT_FAILED
 #: After the last goal went out, how long the arm may take to reach it.
 ARM_TIMEOUT_S = 60.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", metavar="REC", help="recording folder (holds info.player.json)")
-    parser.add_argument("--out", metavar="DIR", help="output folder, new or empty (default: ./<REC name>-replay)")
+    parser.add_argument("--out", metavar="DIR", help="output folder, new or empty, and creatable and writable "
+                                                    "(checked before the work; default: ./<REC name>-replay)")
     parser.add_argument("--config", metavar="FILE", help="replay config TOML (see docs/replay.md)")
     parser.add_argument("--mode", choices=("closest_marker", "gaze_intersection"),
                         help="goal method (overrides [pipeline] mode; default closest_marker)")
@@ -62,6 +68,39 @@ def check_out_dir(path: Path) -> None:
     """Refuse an output folder that exists and is not empty (the replay never overwrites files)."""
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         raise FileExistsError(f"{path} exists and is not an empty folder")
+
+
+def check_out_writable(path: Path) -> None:
+    """Refuse an output folder that cannot be created or written, before any work (the replay would otherwise
+    fail only when writing, after replaying and publishing). Creates the folder and a file in it to find out, and
+    removes what it made.
+
+    Raises
+    ------
+    OSError
+        The message names the path and why (a file where a folder must be, no permission, a read-only or
+        virtual file system).
+    """
+    made = [p for p in (path, *path.parents) if not os.path.lexists(p)]
+    try:
+        blocking = next((p for p in reversed(path.parents) if p.exists() and not p.is_dir()), None)
+        if blocking is not None:
+            raise NotADirectoryError(f"{blocking} is a file, not a folder")
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        reason = exc.strerror if exc.strerror else str(exc)
+        existing = next((p for p in path.parents if os.path.lexists(p)), None)
+        if isinstance(exc, FileNotFoundError) and existing is not None:  # a virtual file system: /proc, /sys
+            reason = f"{existing} lets no folder be made in it ({reason})"
+        raise OSError(f"{path} cannot be created or written: {reason}") from None
+    finally:
+        for p in made:  # deepest first
+            try:
+                p.rmdir()
+            except OSError:
+                continue
 
 
 def progress_bar(total_s: float, *, desc: str, quiet: bool):
@@ -167,7 +206,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path.cwd() / f"{recording.path.resolve().name}-replay"
     try:
         check_out_dir(out)
-    except FileExistsError as exc:
+        check_out_writable(out)
+    except OSError as exc:
         return _fail(EXIT_BAD_INPUT, f"--out: {exc}")
 
     publisher = None
@@ -189,18 +229,21 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if publisher is not None:
             publisher.close()
-    write_outputs(result, out)
     print("\n".join(result_lines(result)))
-    if not args.no_report:
-        from pupil_plugin.report import ArmTrack, write_report
+    try:
+        write_outputs(result, out)
+        if not args.no_report:
+            from pupil_plugin.report import ArmTrack, write_report
 
-        arm = deliveries = None
-        if publisher is not None:
-            arm = ArmTrack.from_arm_states(publisher.arm_states, publisher.pupil_s_from_unix_ns)
-            deliveries = publisher.deliveries
-        report = write_report(result, out / "report", ground_truth=read_truth(recording), arm=arm,
-                              deliveries=deliveries)
-        print(f"report: {report.markdown}")
+            arm = deliveries = None
+            if publisher is not None:
+                arm = ArmTrack.from_arm_states(publisher.arm_states, publisher.pupil_s_from_unix_ns)
+                deliveries = publisher.deliveries
+            report = write_report(result, out / "report", ground_truth=read_truth(recording), arm=arm,
+                                  deliveries=deliveries)
+            print(f"report: {report.markdown}")
+    except OSError as exc:  # it was writable before the work: a full disk, or the folder changed meanwhile
+        return _fail(EXIT_FAILED, f"--out: the outputs could not be written: {exc}")
     print(f"outputs: {out}")
     if publisher is None:
         return EXIT_OK

@@ -43,9 +43,10 @@ from pupil_plugin.core.decision import DecisionParams
 from pupil_plugin.core.depth_correction import DepthCorrection
 from pupil_plugin.core.gaze_intersection import IntersectionParams
 from pupil_plugin.core.localization import LocalizerParams
+from pupil_plugin.core.markers import aruco_dictionary, check_detector_parameters
 from pupil_plugin.core.pipeline import PipelineConfig
 from pupil_plugin.core.stability_window import StabilityParams
-from pupil_plugin.core.workspace import default_workspace_path, load_workspace, read_toml
+from pupil_plugin.core.workspace import Workspace, default_workspace_path, load_workspace, read_toml
 from shared.keys import RobotKeys, check_id
 from shared.messages import GoalMethod
 from shared.transport import TransportConfig
@@ -164,6 +165,7 @@ def replay_config_from_dict(data: Mapping, *, source: str = "<memory>", base_dir
         if section == "decision":
             values["mode"] = GoalMethod(mode)
         params[section] = _construct(cls, values, source, section)
+    _check_detector(params["localizer"], workspace, source)
     correction = _depth_correction(data, pipeline, source, base)
     if correction is not None:
         params["localizer"] = dataclasses.replace(params["localizer"], correction=correction)
@@ -277,6 +279,26 @@ def _construct(cls, values: dict, source: str, section: str):
         return cls(**values)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{source}: {section}: {exc}") from None
+
+
+def _check_detector(localizer: LocalizerParams, workspace: Workspace, source: str) -> None:
+    """The marker detector the pipeline will build at its first frame, built now: a dictionary OpenCV does not
+    know, or one too small for the workspace's marker ids, would refuse every frame; a bad detector parameter
+    would refuse every frame or stop the replay there."""
+    if localizer.dictionary is not None:
+        try:
+            size = aruco_dictionary(localizer.dictionary).bytesList.shape[0]
+        except ValueError:
+            _fail(source, "localizer.dictionary", f"{localizer.dictionary!r} is not an OpenCV ArUco dictionary "
+                                                  f"(e.g. 'DICT_4X4_50')")
+        ids = sorted({*workspace.static_ids, *(i for group in workspace.groups for i in group.ids)})
+        if ids and ids[-1] >= size:
+            _fail(source, "localizer.dictionary", f"{localizer.dictionary} has ids 0..{size - 1}, but the workspace "
+                                                  f"{workspace.source} uses marker id {ids[-1]}")
+    try:
+        check_detector_parameters(localizer.dictionary or workspace.dictionary, localizer.detector_parameters)
+    except ValueError as exc:
+        _fail(source, "localizer.detector_parameters", str(exc))
 
 
 def _read_toml(path: Path, source: str, key: str) -> Mapping:

@@ -12,6 +12,7 @@ the undamaged recording gives. (Missing parts, a cut gaze file and a broken dept
 
 from __future__ import annotations
 
+import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -142,6 +143,12 @@ def cases(n_world: int, n_gaze: int, n_eye: int) -> list[Case]:
              "timestamps were taken from the datums"),
         Case("eye0 timestamps 20 short", timestamps("eye0", lambda a: a[:-20]), "eye0.mp4",
              f"using the first {n_eye - 20}", openness=n_eye - 20),
+        Case("gaze timestamps partly NaN",
+             timestamps("gaze", lambda a: np.where(np.arange(len(a)) % 5 == 0, np.nan, a)), "gaze_timestamps.npy", f"{-(-n_gaze // 5)} of its {n_gaze} timestamps are not finite"),  # none lost
+        Case("eye0 timestamp NaN", timestamps("eye0", lambda a: np.where(np.arange(len(a)) == 5, np.nan, a)),
+             "eye0_timestamps.npy", "not finite and strictly increasing", openness=n_eye - 1),
+        Case("depth.pldata empty", overwrite("depth.pldata", b""), "depth_timestamps.npy",
+             "but depth.pldata has 0 complete records", goals=0),
         Case("gaze timestamps two-dimensional", timestamps("gaze", lambda a: np.stack([a, a], 1)),
              "gaze_timestamps.npy", "must hold a 1-D array"),
         Case("world timestamps running backwards", timestamps("world", lambda a: a[::-1].copy()),
@@ -263,10 +270,18 @@ def test_non_finite_world_timestamps_skip_those_frames_with_a_note(recording, tm
     assert any("world_timestamps.npy" in note for note in result.notes)
 
 
+def _edit_info(rec: Path, **values) -> None:
+    info = json.loads((rec / "info.player.json").read_text(encoding="utf-8"))
+    (rec / "info.player.json").write_text(json.dumps({**info, **values}), encoding="utf-8")
+
+
 @pytest.mark.parametrize("damage, says", [
     (remove("info.player.json"), "has no info.player.json"),
     (overwrite("info.player.json", b'{"meta_version": "2.3", "duration_s": '), "info.player.json is not valid JSON"),
     (overwrite("info.player.json", b'{"meta_version": "2.3"}'), "info.player.json"),
+    (lambda rec: _edit_info(rec, start_time_system_s=1e300), "start_time_system_s must be a Unix time"),
+    (lambda rec: ((rec / "info.player.json").unlink(), (rec / "info.player.json").mkdir()),
+     "info.player.json is a folder"),
 ])
 def test_without_a_valid_info_file_it_is_not_a_recording_and_the_error_names_the_file(recording, tmp_path, damage,
                                                                                        says):

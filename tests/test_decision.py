@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pupil_plugin.core.decision import DecisionParams, GoalDecider
+from pupil_plugin.core.decision import MAX_TTL_MS, DecisionParams, GoalDecider
 from pupil_plugin.core.marker_targets import target_boxes
 from pupil_plugin.core.stability_window import NotStable, StablePoint
 from pupil_plugin.core.workspace import default_workspace_path, load_workspace
@@ -74,3 +74,21 @@ def test_bad_parameters():
         DecisionParams(mode="teleport")
     with pytest.raises(ValueError):
         DecisionParams(offset_m=-1)
+
+
+@pytest.mark.parametrize("ttl_ms", [0, -5, MAX_TTL_MS + 1, 2**63, 99999999999999999999])
+def test_a_goal_life_outside_1_ms_to_a_minute_is_refused_naming_ttl_ms(ttl_ms):
+    # 2**63 and above passed here and crashed GoalPose at the first goal, after the replay had run to it
+    with pytest.raises(ValueError, match=f"ttl_ms must be from 1 to {MAX_TTL_MS} ms"):
+        DecisionParams(ttl_ms=ttl_ms)
+
+
+@pytest.mark.parametrize("ttl_ms", [500.0, True, "500"])
+def test_a_goal_life_must_be_an_integer(ttl_ms):
+    with pytest.raises(ValueError, match="ttl_ms must be an integer"):
+        DecisionParams(ttl_ms=ttl_ms)
+
+
+def test_the_longest_goal_life_reaches_the_goal():
+    decider = GoalDecider(DecisionParams(mode="gaze_intersection", ttl_ms=MAX_TTL_MS))
+    assert decide(decider).ttl_ms == MAX_TTL_MS == 60_000

@@ -467,3 +467,11 @@ def test_an_absurd_but_finite_time_is_refused_not_a_crash(stream, kind):
     pipeline.process(flush=True)
     assert pipeline.status.invalid_inputs == 1
 
+
+
+@pytest.mark.parametrize("gap_s", [-1.0, 0.0, math.nan, math.inf])
+def test_a_gaze_gap_that_no_gaze_fits_in_is_refused_naming_max_gaze_gap_s(gap_s):
+    # -1 was accepted: every frame then had no recent gaze, so there was never a gaze point and never a goal
+    workspace = load_workspace(default_workspace_path())
+    with pytest.raises(ValueError, match="max_gaze_gap_s must be a positive number of seconds"):
+        PipelineConfig(workspace=workspace, max_gaze_gap_s=gap_s)

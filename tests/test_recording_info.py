@@ -83,6 +83,22 @@ def test_invalid_values_name_the_key(tmp_path, change, needle):
         read_info(tmp_path)
 
 
+@pytest.mark.parametrize("start_s", [1e300, 4.2e9, -1.0])
+def test_a_start_time_outside_1970_to_2100_is_refused_naming_the_key(tmp_path, start_s):
+    # 1e300 s made the first Unix-time stamp an OverflowError deep in the replay, not an error about the file
+    write_json(tmp_path, {**PUPIL_INFO, "start_time_system_s": start_s})
+    with pytest.raises(InfoFileError, match="start_time_system_s must be a Unix time from 1970 to 2100"):
+        read_info(tmp_path)
+    with pytest.raises(ValueError, match="start_time_system_s"):
+        RecordingInfo(start_time_system_s=start_s, start_time_synced_s=2.0)
+
+
+@pytest.mark.parametrize("start_s", [0.0, 1.7e9, 4_102_444_799.0])
+def test_any_start_time_from_1970_to_2100_is_read(tmp_path, start_s):
+    write_json(tmp_path, {**PUPIL_INFO, "start_time_system_s": start_s})
+    assert read_info(tmp_path).start_time_system_s == start_s
+
+
 @pytest.mark.parametrize("duration_s", [-4990.0, -0.5, 0.0])
 def test_negative_duration_is_read_as_player_reads_it(tmp_path, duration_s):
     # Capture writes stop − start in Pupil time: negative after Pupil Remote "T" set the clock back mid-recording,

@@ -190,6 +190,28 @@ def test_unreadable_timestamps_file(tmp_path):
         np.testing.assert_array_equal(reader.timestamps, [5.0])
 
 
+def test_non_finite_timestamps_are_reported_with_file_and_count_and_taken_from_the_datums(tmp_path):
+    write_pupil_stream(tmp_path, "gaze", [gaze(1.0 + i) for i in range(5)])
+    np.save(tmp_path / "gaze_timestamps.npy", np.array([1.0, np.nan, 3.0, np.inf, -np.inf]))
+    with PldataReader(tmp_path, "gaze") as reader:
+        (damage,) = reader.damage
+        assert damage.file == "gaze_timestamps.npy" and damage.record_index == 1
+        assert "3 of its 5 timestamps are not finite" in damage.reason
+        np.testing.assert_array_equal(reader.timestamps, [1.0, 2.0, 3.0, 4.0, 5.0])
+        assert list(reader.indices_between(0.0, 10.0)) == [0, 1, 2, 3, 4]  # nothing lost
+
+
+def test_a_non_finite_timestamp_whose_datum_has_none_either_is_never_in_a_window(tmp_path):
+    data = [gaze(1.0), gaze(2.0), {"topic": "gaze.3d.0.", "timestamp": "soon"}]
+    (tmp_path / "gaze.pldata").write_bytes(b"".join(pupil_record(d) for d in data))
+    np.save(tmp_path / "gaze_timestamps.npy", np.array([1.0, np.nan, np.nan]))
+    with PldataReader(tmp_path, "gaze") as reader:
+        assert {d.file for d in reader.damage} == {"gaze_timestamps.npy", "gaze.pldata"}
+        assert any(d.file == "gaze.pldata" and d.record_index == 2 for d in reader.damage)
+        np.testing.assert_array_equal(reader.timestamps, [1.0, 2.0, np.nan])
+        assert list(reader.indices_between(-1e9, 1e9)) == [0, 1]
+
+
 def test_datum_without_timestamp_is_reported_and_never_in_a_window(tmp_path):
     records = [pupil_record(gaze(1.0)), msgpack.packb(("x", msgpack.packb({"topic": "x"}, use_bin_type=True)),
                                                       use_bin_type=True)]

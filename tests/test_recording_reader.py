@@ -171,3 +171,22 @@ def test_invalid_info_file(tmp_path):
     (tmp_path / "info.player.json").write_text(json.dumps({**INFO, "start_time_synced_s": "soon"}))
     with pytest.raises(NotARecordingError, match="start_time_synced_s"):
         PupilRecording(tmp_path)
+
+
+def test_an_info_file_that_is_a_folder_is_named_as_such(capture_folder):
+    (capture_folder / "info.player.json").unlink()
+    (capture_folder / "info.player.json").mkdir()
+    with pytest.raises(NotARecordingError, match="info.player.json is a folder") as refused:
+        PupilRecording(capture_folder)
+    assert "has no info.player.json" not in str(refused.value)
+
+
+def test_non_finite_stream_timestamps_are_a_problem_check_names(capture_folder):
+    path = capture_folder / "gaze_timestamps.npy"
+    timestamps = np.load(path)
+    timestamps[[1, 2]] = [np.nan, np.inf]
+    np.save(path, timestamps)
+    rec = PupilRecording(capture_folder)
+    named = [p for p in rec.check() if p.file == "gaze_timestamps.npy"]
+    assert len(named) == 1 and f"2 of its {len(timestamps)} timestamps are not finite" in named[0].reason
+    assert np.all(np.isfinite(rec.pldata("gaze").timestamps))  # each taken from its datum

@@ -319,6 +319,49 @@ def test_a_broken_depth_frame_replays_without_depth(recording, tmp_path):
     assert result.world_frames == len(PupilRecording(recording).video("world"))
 
 
+@pytest.mark.parametrize("content", [b"", b"\x00" * 1000], ids=["empty", "garbage"])
+def test_a_depth_file_without_one_readable_frame_replays_without_depth(recording, tmp_path, content):
+    copy = copy_without(recording, tmp_path)
+    (copy / "depth.pldata").write_bytes(content)  # was a TypeError on the missing frame size
+    result = run_replay(copy, gaze_config())
+    assert any(n.startswith("depth.pldata: holds no readable depth frame — no depth") for n in result.notes)
+    assert result.world_frames == len(PupilRecording(recording).video("world")) and result.goals == ()
+    assert {p.method for p in result.headset_poses if p.valid} == {"pnp"}
+    assert result.refusals  # the double blink came and was refused, for want of a gaze point
+
+
+@pytest.mark.parametrize("decoding", ["process", "inline"])
+def test_a_non_finite_eye_timestamp_skips_that_eye_frame_with_a_note(recording, replayed, tmp_path, decoding):
+    copy = copy_without(recording, tmp_path)
+    timestamps = np.load(copy / "eye0_timestamps.npy")
+    timestamps[[10, 11]] = [np.nan, np.inf]  # one NaN stopped the replay (EyeOpenness.update refuses it)
+    np.save(copy / "eye0_timestamps.npy", timestamps)
+    result = run_replay(copy, gaze_config(), decoding=decoding)
+    assert "eye0_timestamps.npy: 2 eye0 frames have no finite timestamp and were skipped" in result.notes
+    assert len(result.openness) == len(replayed.openness) - 2
+    assert [g.target_id for g in result.goals] == [g.target_id for g in replayed.goals]
+
+
+def test_pupil_datums_that_give_no_openness_are_counted_in_a_note(recording, replayed, tmp_path):
+    copy = copy_without(recording, tmp_path)
+    with open(recording / "pupil.pldata", "rb") as fh:
+        records = list(msgpack.Unpacker(fh, raw=False))
+    eye0 = spoiled = 0
+    with open(copy / "pupil.pldata", "wb") as fh:  # every 20th 2D datum of eye 0 without a usable time
+        for topic, payload in records:
+            datum = msgpack.unpackb(payload, raw=False)
+            if topic.startswith("pupil.0.") and "2d" in topic:
+                if eye0 % 20 == 10:  # not the first: before any centre a frame has no openness
+                    datum["timestamp"], spoiled = math.nan, spoiled + 1
+                eye0 += 1
+            fh.write(msgpack.packb((topic, msgpack.packb(datum, use_bin_type=True)), use_bin_type=True))
+    result = run_replay(copy, gaze_config())
+    (note,) = [n for n in result.notes if n.startswith("pupil.pldata:")]
+    assert note.startswith(f"pupil.pldata: {spoiled} of the {eye0} pupil datums of eye 0 gave no openness sample "
+                           f"(last: pupil datum: 'timestamp' must be a finite number, got nan)")
+    assert 0 < spoiled < eye0 and len(result.openness) == len(replayed.openness)  # their frames hold the centre
+
+
 def test_recorded_openness_asked_for_but_missing_is_said(recording):
     result = run_replay(recording, dataclasses.replace(gaze_config(), openness="recorded"))
     assert any(n.startswith(f"{RECORDED_OPENNESS_STREAM}.pldata: missing") for n in result.notes)

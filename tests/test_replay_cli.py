@@ -8,7 +8,7 @@ import pytest
 
 from pupil_plugin.cli import main
 from pupil_plugin.demo_cli import free_loopback_port
-from pupil_plugin.replay_cli import EXIT_BAD_INPUT, EXIT_OK, EXIT_PUBLISH_FAILED
+from pupil_plugin.replay_cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, EXIT_PUBLISH_FAILED
 from test_replay import simulate
 
 
@@ -65,3 +65,43 @@ def test_a_negative_recorded_duration_gives_an_empty_progress_bar_not_a_crash():
     with bar:
         progress(3.0, -4990.0)
         assert bar.total == 0.0 and bar.n == 0.0
+
+
+@pytest.mark.parametrize("out", ["afile/sub", "afile/sub/deeper", "afile"])
+def test_an_out_that_cannot_be_created_is_refused_before_any_work(recording, tmp_path, monkeypatch, capsys, out):
+    # a file in --out's path failed with a traceback when writing, after the replay (and after publishing)
+    import pupil_plugin.replay as replay
+
+    (tmp_path / "afile").write_text("precious")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(replay, "run_replay", lambda *a, **k: pytest.fail("the replay ran"))
+    assert main(["replay", str(recording), "--out", out, "--quiet"]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert err.startswith("gaze-robot replay: --out: ") and "Traceback" not in err
+    assert ("afile is a file, not a folder" if out != "afile" else "afile exists and is not an empty folder") in err
+    assert (tmp_path / "afile").read_text() == "precious" and sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_the_writable_check_leaves_no_folder_behind(tmp_path):
+    from pupil_plugin.replay_cli import check_out_writable
+
+    check_out_writable(tmp_path / "new" / "out")
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "empty").mkdir()
+    check_out_writable(tmp_path / "empty")
+    assert [p.name for p in tmp_path.iterdir()] == ["empty"] and list((tmp_path / "empty").iterdir()) == []
+
+
+def test_outputs_that_cannot_be_written_after_the_replay_exit_1_with_the_reason(recording, tmp_path, monkeypatch,
+                                                                                 capsys):
+    import pupil_plugin.replay as replay
+
+    def full_disk(result, out_dir):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(replay, "write_outputs", full_disk)
+    out = tmp_path / "out"
+    assert main(["replay", str(recording), "--out", str(out), "--quiet", "--no-report"]) == EXIT_FAILED
+    captured = capsys.readouterr()
+    assert "x real time" in captured.out  # what the replay found is printed all the same
+    assert "--out: the outputs could not be written: [Errno 28] No space left on device" in captured.err

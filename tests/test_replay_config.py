@@ -160,6 +160,47 @@ def test_values_the_parameters_refuse_are_reported_with_their_section(tmp_path, 
         load_replay_config(write(tmp_path, text))
 
 
+@pytest.mark.parametrize("text, message", [
+    # each of these loaded, then crashed the replay at its first frame or refused every frame (no pose, no goal)
+    ("[localizer.detector_parameters]\nadaptiveThreshWinSizeMin = -3\n",
+     "localizer.detector_parameters: OpenCV's ArUco detector refuses .*adaptiveThreshWinSizeMin >= 3"),
+    ("[localizer.detector_parameters]\nadaptiveThreshWinSizeStep = 0\n",
+     "localizer.detector_parameters: .*adaptiveThreshWinSizeStep > 0"),
+    ("[localizer.detector_parameters]\nfoo = 3\n", "localizer.detector_parameters: unknown ArUco detector "
+                                                    "parameter 'foo'"),
+    ("[localizer.detector_parameters]\nadaptiveThreshWinSizeMin = 3.5\n",
+     "localizer.detector_parameters: bad value 3.5 for ArUco detector parameter 'adaptiveThreshWinSizeMin'"),
+    ("[localizer]\ndictionary = 'DICT_FOO'\n", "localizer.dictionary: 'DICT_FOO' is not an OpenCV ArUco dictionary"),
+    ("[localizer]\ndictionary = 'DICT_4X4_50'\n[localizer.detector_parameters]\nmarkerBorderBits = 0\n",
+     "localizer.detector_parameters: .*markerBorderBits > 0"),
+    ("[decision]\nttl_ms = 99999999999999999999\n", "decision: ttl_ms must be from 1 to 60000 ms"),
+    ("[pipeline]\nmax_gaze_gap_s = -1.0\n", "pipeline: max_gaze_gap_s must be a positive number"),
+])
+def test_values_that_would_crash_or_silently_disable_the_replay_are_refused_at_load(tmp_path, text, message):
+    with pytest.raises(ValueError, match=message) as refused:
+        load_replay_config(write(tmp_path, text))
+    assert str(refused.value).startswith(str(tmp_path / "replay.toml"))
+
+
+def test_a_dictionary_too_small_for_the_workspaces_markers_is_refused(tmp_path):
+    thesis = default_workspace_path().read_text(encoding="utf-8")
+    workspace = thesis.replace("\nid = 9\n", "\nid = 45\n")  # DICT_4X4_50 holds it; DICT_APRILTAG_16h5 (30) not
+    assert workspace != thesis
+    (tmp_path / "lab.toml").write_text(workspace, encoding="utf-8")
+    with pytest.raises(ValueError, match="localizer.dictionary: DICT_APRILTAG_16h5 has ids 0..29, but the "
+                                         "workspace .* uses marker id 45"):
+        load_replay_config(write(tmp_path, "[pipeline]\nworkspace = 'lab.toml'\n"
+                                           "[localizer]\ndictionary = 'DICT_APRILTAG_16h5'\n"))
+    assert load_replay_config(write(tmp_path, "[pipeline]\nworkspace = 'lab.toml'\n"
+                                              "[localizer]\ndictionary = 'DICT_4X4_100'\n"))
+
+
+def test_valid_detector_settings_are_kept(tmp_path):
+    config = load_replay_config(write(tmp_path, "[localizer]\ndictionary = 'DICT_4X4_50'\n"
+                                                "[localizer.detector_parameters]\nadaptiveThreshWinSizeMin = 5\n"))
+    assert config.pipeline.localizer.detector_parameters == {"adaptiveThreshWinSizeMin": 5}
+
+
 def test_missing_workspace_and_bad_profile_name_the_key(tmp_path):
     with pytest.raises(ValueError, match="pipeline.workspace"):
         load_replay_config(write(tmp_path, '[pipeline]\nworkspace = "nowhere.toml"\n'))

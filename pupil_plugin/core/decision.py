@@ -17,7 +17,11 @@ from pupil_plugin.core.stability_window import NotStable, StablePoint
 from shared.geometry import quat_from_matrix
 from shared.messages import GoalMethod, GoalPose, next_sequence
 
-__all__ = ["DecisionParams", "Refusal", "GoalDecider"]
+__all__ = ["MAX_TTL_MS", "DecisionParams", "Refusal", "GoalDecider"]
+
+#: The longest goal life a config may ask for. The daemon refuses goals older than its own max_age_ms (500 ms by
+#: default) whatever ttl_ms says; a goal decided a minute ago is no longer what the user is looking at.
+MAX_TTL_MS = 60_000
 
 
 @dataclass(frozen=True)
@@ -36,8 +40,11 @@ class DecisionParams:
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"{name} must be a finite non-negative number, got {value}")
-        if self.ttl_ms < 1:
-            raise ValueError(f"ttl_ms must be >= 1, got {self.ttl_ms}")
+        if isinstance(self.ttl_ms, bool) or not isinstance(self.ttl_ms, (int, np.integer)):
+            raise ValueError(f"ttl_ms must be an integer number of milliseconds, got {self.ttl_ms!r}")
+        if not 1 <= self.ttl_ms <= MAX_TTL_MS:
+            raise ValueError(f"ttl_ms must be from 1 to {MAX_TTL_MS} ms, got {self.ttl_ms}")
+        object.__setattr__(self, "ttl_ms", int(self.ttl_ms))
 
 
 @dataclass(frozen=True)

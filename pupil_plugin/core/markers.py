@@ -28,6 +28,7 @@ __all__ = [
     "MarkerDetections",
     "aruco_dictionary",
     "make_aruco_detector",
+    "check_detector_parameters",
     "to_gray",
     "refine_corners",
     "detect_markers",
@@ -122,6 +123,27 @@ def make_aruco_detector(dictionary: str | int = "DICT_4X4_50",
         except (TypeError, cv2.error) as exc:
             raise ValueError(f"bad value {value!r} for ArUco detector parameter {key!r}: {exc}") from exc
     return cv2.aruco.ArucoDetector(aruco_dictionary(dictionary), detector_parameters)
+
+
+def check_detector_parameters(dictionary: str | int = "DICT_4X4_50",
+                              parameters: Mapping[str, float | int] | None = None) -> None:
+    """Raise ``ValueError`` for what OpenCV would refuse only when detecting: unknown names, values of the wrong
+    type, and values its detector asserts against (an adaptive threshold window below 3, a step of 0, …).
+
+    Detecting one marker of ``dictionary`` runs every stage that checks a parameter, so a host can refuse the
+    settings when it loads them instead of failing on every frame.
+    """
+    detector = make_aruco_detector(dictionary, parameters)
+    codes = detector.getDictionary()
+    side_px = 10 * (codes.markerSize + 2)
+    image = np.full((2 * side_px, 2 * side_px), 255, np.uint8)
+    image[side_px // 2:side_px // 2 + side_px, side_px // 2:side_px // 2 + side_px] = \
+        cv2.aruco.generateImageMarker(codes, 0, side_px)
+    try:
+        detector.detectMarkers(image)
+    except cv2.error as exc:
+        raise ValueError(f"OpenCV's ArUco detector refuses {dict(parameters or {})}: "
+                         f"{getattr(exc, 'err', exc)}") from None
 
 
 def to_gray(image) -> np.ndarray:

@@ -97,6 +97,8 @@ class PipelineConfig:
             raise ValueError(f"decision.mode {self.decision.mode.value!r} disagrees with mode {self.mode.value!r}")
         if not 0.0 <= self.min_gaze_confidence <= 1.0:
             raise ValueError(f"min_gaze_confidence must be in [0, 1], got {self.min_gaze_confidence}")
+        if not (math.isfinite(self.max_gaze_gap_s) and self.max_gaze_gap_s > 0):  # <= 0: no frame ever gets gaze
+            raise ValueError(f"max_gaze_gap_s must be a positive number of seconds, got {self.max_gaze_gap_s}")
 
     @property
     def intersection_params(self) -> IntersectionParams:

@@ -29,6 +29,7 @@ from .problems import DecodeError
 __all__ = [
     "INFO_FILE_NAME",
     "META_VERSION",
+    "UNIX_TIME_RANGE_S",
     "MIN_PLAYER_VERSION",
     "RECORDING_SOFTWARE_NAME",
     "InfoFileError",
@@ -45,6 +46,9 @@ RECORDING_SOFTWARE_NAME = "Pupil Capture"
 _REQUIRED_KEYS = ("meta_version", "min_player_version", "recording_uuid", "start_time_system_s",
                   "start_time_synced_s", "duration_s", "recording_software_name", "recording_software_version")
 _VERSION_RE = re.compile(r"^\d+(\.\d+)*$")
+#: A start time a real clock gives: 1970 up to 2100-01-01 in Unix seconds. Beyond it, the Unix times of the
+#: recording's events (nanoseconds in every message) would not fit in 64 bits, or not even in a float.
+UNIX_TIME_RANGE_S = (0.0, 4_102_444_800.0)
 
 
 class InfoFileError(DecodeError):
@@ -90,7 +94,7 @@ class RecordingInfo:
     Parameters
     ----------
     start_time_system_s : float
-        Unix time (s) when the recording started.
+        Unix time (s) when the recording started, within :data:`UNIX_TIME_RANGE_S` (1970 to 2100).
     start_time_synced_s : float
         Pupil time (s) of the same instant.
     duration_s : float
@@ -124,6 +128,10 @@ class RecordingInfo:
                 raise ValueError(f"{key} must be a number of seconds, got {value!r}")
             object.__setattr__(self, key, float(value))
             _check_float(key, getattr(self, key))
+        low, high = UNIX_TIME_RANGE_S
+        if not low <= self.start_time_system_s < high:
+            raise InfoFileError(f"{INFO_FILE_NAME}: start_time_system_s must be a Unix time from 1970 to 2100 "
+                                f"({low:.0f} to {high:.0f} s), got {self.start_time_system_s!r}")
         try:
             uuid_module.UUID(_check_str("recording_uuid", self.recording_uuid))
         except ValueError as exc:

@@ -263,7 +263,8 @@ class PldataReader(Sequence):
 
     Indexing gives the decoded datum (a ``dict``; arrays come back as lists) of record *i* in file order.
     ``timestamps[i]`` is its Pupil time in seconds. Damage never raises here: ``damage`` lists it (cut-off
-    records, a missing or disagreeing timestamps file, in which case the timestamps are taken from the data).
+    records, a missing or disagreeing timestamps file, in which case the timestamps are taken from the data, and
+    NaN or infinite timestamps in it, each then taken from its datum).
 
     Raises
     ------
@@ -303,19 +304,33 @@ class PldataReader(Sequence):
             damages.append(Damage(ts_name, f"{exc}; timestamps were taken from the datums of {self.path.name}"))
         else:
             if len(timestamps) == n:
-                return timestamps
+                return self._finite(timestamps, damages)
             damages.append(Damage(
                 ts_name, f"has {len(timestamps)} timestamps but {self.path.name} has {n} complete records; "
                          f"timestamps were taken from the datums"))
         return self._timestamps_from_data(damages)
 
-    def _timestamps_from_data(self, damages: list[Damage]) -> np.ndarray:
-        timestamps = np.full(len(self._starts), np.nan)
+    def _finite(self, timestamps: np.ndarray, damages: list[Damage]) -> np.ndarray:
+        """``timestamps`` with each non-finite one (NaN or inf in the file) replaced by its datum's own."""
+        bad = np.flatnonzero(~np.isfinite(timestamps))
+        if not bad.size:
+            return timestamps
+        damages.append(Damage(self.timestamps_path.name, f"{bad.size} of its {len(timestamps)} timestamps are not "
+                                                         f"finite; those were taken from the datums",
+                              record_index=int(bad[0])))
+        return self._timestamps_from_data(damages, np.array(timestamps), bad)
+
+    def _timestamps_from_data(self, damages: list[Damage], timestamps: np.ndarray | None = None,
+                              indices=None) -> np.ndarray:
+        """``timestamps`` (all NaN by default) with those at ``indices`` (all by default) read from the datums."""
+        if timestamps is None:
+            timestamps = np.full(len(self._starts), np.nan)
         bad = []
-        for i in range(len(timestamps)):
+        for i in range(len(timestamps)) if indices is None else map(int, indices):
             try:
                 timestamps[i] = check_finite(self[i].get("timestamp"))
             except (ValueError, DecodeError):
+                timestamps[i] = np.nan
                 bad.append(i)
         if bad:
             damages.append(Damage(self.path.name, f"{len(bad)} datums have no usable 'timestamp'; they are never "

@@ -76,7 +76,12 @@ class PupilRecording:
             raise NotARecordingError(f"{self.path} does not exist")
         if not self.path.is_dir():
             raise NotARecordingError(f"{self.path} is a file, not a recording folder")
-        if not (self.path / INFO_FILE_NAME).is_file():
+        info_path = self.path / INFO_FILE_NAME
+        if info_path.exists() and not info_path.is_file():
+            kind = "a folder" if info_path.is_dir() else "not a regular file"
+            raise NotARecordingError(f"{self.path}: {INFO_FILE_NAME} is {kind}, not the recording's meta data file, "
+                                     f"so this is not a Pupil recording")
+        if not info_path.is_file():
             if (self.path / "info.csv").is_file():
                 raise NotARecordingError(f"{self.path} is an old-style Pupil recording (info.csv, no "
                                          f"{INFO_FILE_NAME}); open it once in Pupil Player 2.0+ to upgrade it")

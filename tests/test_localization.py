@@ -198,6 +198,48 @@ def test_one_or_two_markers_with_depth_are_resolved_by_fusion(frames, ids):
         assert translation < 0.02 and rotation < 1.0
 
 
+def _with_focal_off(intrinsics, factor):
+    K = intrinsics.K.copy()
+    K[0, 0] *= factor
+    K[1, 1] *= factor
+    return CameraIntrinsics(intrinsics.width, intrinsics.height, K, intrinsics.D)
+
+
+def test_a_colour_calibration_the_image_and_depth_disagree_on_gives_no_pose(frames):
+    # Focal length 5 % off: the fused pose fails the image's gate, and so does Horn's on its own. Before, Horn's
+    # ungated pose went out (method "horn", 47 mm off, reprojecting 7 px off the image).
+    wrong = _with_focal_off(INTRINSICS, 1.05)
+    result = HeadsetLocalizer(WORKSPACE, wrong).update(frames[0].bgr, frames[0].depth_m, 0.0)
+    assert isinstance(result, NoEstimate)
+    assert "fused: reprojection error" in result.reason and "horn: reprojection error" in result.reason
+
+
+def test_a_few_markers_depth_does_not_outvote_the_image_of_the_others(frames):
+    # Depth on one marker only, and 4 cm too long (a reflective patch): its pose puts most of the other markers
+    # where they are not seen, so the image decides (PnP on all of them), not that marker's depth.
+    frame = frames[0]
+    k = frame.markers.ids.tolist().index(6)
+    inside = np.zeros(frame.depth_m.shape, np.uint8)
+    cv2.fillConvexPoly(inside, np.round(frame.markers.corners_px[k]).astype(np.int32), 1)
+    depth = np.where(inside > 0, frame.depth_m + 0.04, 0.0).astype(np.float32)
+    result = HeadsetLocalizer(WORKSPACE, INTRINSICS).update(frame.bgr, depth, 0.0)
+    assert result and result.method == "pnp" and len(result.markers_used) >= 12
+    translation, rotation = errors(result, frame.T_world_camera)
+    assert translation < 0.005 and rotation < 0.2
+
+
+def test_horn_leaves_markers_in_a_row_to_pnp(frames):
+    # Depth of two markers side by side fixes the rotation about their row only over a 5.6 cm lever arm.
+    localizer = HeadsetLocalizer(subset_map([3, 4]), INTRINSICS, LocalizerParams(method="horn"))
+    for i, frame in enumerate(frames):
+        result = localizer.update(frame.bgr, frame.depth_m, i / 30)
+        assert result and result.method == "pnp", getattr(result, "reason", "")
+        translation, rotation = errors(result, frame.T_world_camera)
+        assert translation < 0.02 and rotation < 0.5
+    spread = HeadsetLocalizer(subset_map([3, 5, 8, 10]), INTRINSICS, LocalizerParams(method="horn"))  # the thesis four
+    assert spread.update(frames[0].bgr, frames[0].depth_m, 0.0).method == "horn"  # spread out: Horn's own
+
+
 @pytest.mark.parametrize(
     ("bgr", "depth", "t", "reason"),
     [
@@ -260,6 +302,25 @@ def test_smoothing_reduces_jitter_and_restarts_on_a_jump(renderer):
     # 30 cm away: not smoothed towards the old pose.
     assert not smooth[8].smoothed
     assert errors(smooth[8], moved)[0] < 0.005
+
+
+def test_smoothing_follows_a_steady_turn_without_restarting(renderer):
+    # The jump test compares raw poses frame to frame: the smoothed pose lags a steady turn by about rate × tau
+    # (here 30°/s × 0.2 s = 6°, beyond the 5° jump limit), which before restarted the smoothing every few frames.
+    from pupil_plugin.core.markers import MarkerDetections
+    localizer = HeadsetLocalizer(WORKSPACE, INTRINSICS, LocalizerParams(smoothing_time_constant_s=0.2))
+    T0 = default_head_pose(2.0)
+    restarts, lags = 0, []
+    for i in range(60):
+        t = i / 30
+        T = T0.copy()
+        T[:3, :3] = T0[:3, :3] @ cv2.Rodrigues(np.array([0.0, np.radians(30.0 * t), 0.0]))[0]
+        estimate = LocalizationResult(T, t, "fused", 0.0, 0.0, (), (), MarkerDetections.empty(), np.zeros((0, 4, 3)))
+        out = localizer._smooth(estimate)
+        restarts += not out.smoothed
+        lags.append(np.degrees(rotation_angle_between(out.T_world_camera[:3, :3], T[:3, :3])))
+    assert restarts == 1  # the first pose only
+    assert np.median(lags[30:]) == pytest.approx(30.0 * 0.2, rel=0.15)
 
 
 # --- the per-frame arithmetic against OpenCV ------------------------------------------------------------

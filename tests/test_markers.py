@@ -240,6 +240,22 @@ def test_expected_markers_are_tracked_without_the_detector():
     assert np.abs(match(detections, placements)).max() < 0.25
 
 
+def test_a_marker_whose_prediction_overshoots_is_found_where_it_was_last_seen():
+    # A fast head turn: the caller's prediction puts marker 1 far from where it is, beyond the search region's
+    # padding; it has moved little since the last frame, so the region around its last place finds it.
+    size = (960, 540)
+    seen = [(0, square((200, 200), 40)), (1, square((700, 400), 40)), (2, square((450, 150), 40))]
+    tracker = TrackingMarkerDetector(intrinsics_for(size), params=TrackingParams(discovery_grid=(0, 0)))
+    first = tracker.detect(render(size, seen), np.array([0, 1, 2]), np.array([c for _i, c in seen]))
+    assert sorted(first.ids.tolist()) == [0, 1, 2]
+    now = [(0, square((203, 201), 40)), (1, square((704, 401), 40)), (2, square((453, 151), 40))]
+    overshot = np.array([now[0][1], square((560, 260), 40), now[2][1]])  # marker 1 predicted 200 px off
+    detections = tracker.detect(render(size, now), np.array([0, 1, 2]), overshot)
+    assert not detections.full_frame
+    assert sorted(detections.ids.tolist()) == [0, 1, 2]
+    np.testing.assert_allclose(detections.corners_px[detections.ids.tolist().index(1)], now[1][1], atol=0.3)
+
+
 def test_a_wrong_expectation_is_not_confirmed():
     size = (960, 540)
     placements = [(0, square((200, 200), 40)), (1, square((700, 400), 40))]

@@ -144,7 +144,11 @@ class LocalizerParams:
     marker_gate_factor : float
         …if also farther than this many times the typical marker residual.
     max_residual_rms_m : float
-        Largest accepted RMS of the 3D corner residuals of the markers used.
+        Largest accepted RMS of the 3D corner residuals of the markers used (Horn and fused).
+    min_horn_spread_m : float
+        ``horn``: the corners with depth must spread at least this far (RMS) across their main line. Depth of markers
+        in a row leaves the rotation about the row open (measured: 2 markers side by side, 15 cm and 4° off with good
+        residuals); such a frame goes to PnP.
     max_reprojection_rms_px : float
         Largest accepted RMS reprojection error (PnP and fused); also the per-marker outlier gate of PnP.
     pixel_sigma_px : float
@@ -177,6 +181,7 @@ class LocalizerParams:
     marker_gate_m: float = 0.010
     marker_gate_factor: float = 4.0
     max_residual_rms_m: float = 0.03
+    min_horn_spread_m: float = 0.05
     max_reprojection_rms_px: float = 4.0
     pixel_sigma_px: float = 0.3
     depth_sigma_floor_m: float = 0.001
@@ -197,7 +202,8 @@ class LocalizerParams:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if not isinstance(self.min_depth_markers, int) or self.min_depth_markers < 1:
             raise ValueError(f"min_depth_markers must be a positive integer, got {self.min_depth_markers!r}")
-        for name in ("marker_gate_m", "marker_gate_factor", "max_residual_rms_m", "max_reprojection_rms_px",
+        for name in ("marker_gate_m", "marker_gate_factor", "max_residual_rms_m", "min_horn_spread_m",
+                     "max_reprojection_rms_px",
                      "pixel_sigma_px", "depth_sigma_floor_m", "min_z_m", "pnp_ambiguity_ratio",
                      "max_prediction_age_s", "jump_translation_m", "jump_rotation_deg"):
             value = getattr(self, name)
@@ -316,6 +322,7 @@ class HeadsetLocalizer:
         )
         self._raw: list[_Pose] = []  # the last two raw poses, oldest first
         self._smoothed: _Pose | None = None
+        self._smoothing_raw: _Pose | None = None  # the raw pose the smoothing last saw
         self._noise: _Noise | None = None  # the fused refinement's current estimate of image and depth noise
         self._T_camera_world: np.ndarray | None = None  # the inverse of the last estimate's raw pose, if known
         # What depends only on the map, the camera and the parameters, once: the per-frame work is on a few
@@ -348,7 +355,7 @@ class HeadsetLocalizer:
         """Forget the past: the next frame is searched in full and nothing is smoothed."""
         self.detector.reset()
         self._raw = []
-        self._smoothed = None
+        self._smoothed = self._smoothing_raw = None
         self._noise = None
 
     # --- the frame -----------------------------------------------------------------------------------
@@ -599,8 +606,11 @@ class HeadsetLocalizer:
         if tau == 0:
             return estimate
         raw = estimate.T_world_camera
-        previous = self._smoothed
-        if previous is None or not self._continues(previous, raw, estimate.t_pupil_s):
+        previous, last_raw = self._smoothed, self._smoothing_raw
+        self._smoothing_raw = _Pose(raw, estimate.t_pupil_s)
+        # A jump is judged against the last raw pose: the smoothed pose lags a steady head turn by its rate × tau,
+        # which would read as a jump every few frames.
+        if previous is None or last_raw is None or not self._continues(last_raw, raw, estimate.t_pupil_s):
             self._smoothed = _Pose(raw, estimate.t_pupil_s)
             return estimate
         alpha = 1.0 - np.exp(-(estimate.t_pupil_s - previous.t_pupil_s) / tau)
@@ -617,6 +627,14 @@ class HeadsetLocalizer:
         moved = np.linalg.norm(raw[:3, 3] - previous.T_world_camera[:3, 3])
         turned = np.degrees(rotation_angle_between(previous.T_world_camera[:3, :3], raw[:3, :3]))
         return moved <= self.params.jump_translation_m and turned <= self.params.jump_rotation_deg
+
+
+def _spread_across_main_line(points: np.ndarray) -> float:
+    """RMS distance (m) of points (…, 3) from the line through their centroid along their main axis."""
+    flat = points.reshape(-1, 3)
+    centred = flat - flat.mean(axis=0)
+    smallest_two = np.linalg.eigvalsh(centred.T @ centred / len(flat))[:2]
+    return math.sqrt(max(float(smallest_two.sum()), 0.0))
 
 
 # --- one frame's solve ------------------------------------------------------------------------------
@@ -731,6 +749,7 @@ class _Estimate:
 @dataclass(frozen=True)
 class _Failure:
     reason: str
+    in_a_row: bool = False  # Horn refused markers in a row: the frame goes to PnP
 
     def __bool__(self) -> bool:
         return False
@@ -767,7 +786,7 @@ class _Solve:
             horn = self.horn(with_depth, count, gated=p.method == "horn")
             if horn:
                 return self.fused(horn, with_depth, count == len(with_depth)) if p.method == "fused" else horn
-            if p.method == "horn":
+            if p.method == "horn" and not horn.in_a_row:
                 return horn
         return self.pnp()
 
@@ -817,6 +836,12 @@ class _Solve:
         rms = _rms(marker_rms if every else marker_rms[active])
         if rms > p.max_residual_rms_m:
             return _Failure(f"Horn residual {rms * 1000:.1f} mm RMS exceeds {p.max_residual_rms_m * 1000:.0f} mm")
+        if gated:  # the fused refinement takes the rotation about a row of markers from the image
+            across = _spread_across_main_line(self.world[active])
+            if across < p.min_horn_spread_m:
+                return _Failure(f"Horn: the {count} markers with depth lie in a row (their corners spread "
+                                f"{across * 1000:.0f} mm across it, less than {p.min_horn_spread_m * 1000:.0f} mm): "
+                                "depth leaves the rotation about it open", in_a_row=True)
         if not gated:
             return _Estimate(T_world_camera, "horn", active, rms, float("nan"), T_camera_world, every)
         return self._gate(T_world_camera, "horn", active, residual_rms_m=rms,
@@ -905,7 +930,12 @@ class _Solve:
             # Markers without depth join if the depth pose already puts them where they are seen.
             errors = self._marker_reprojection(_to_camera_from(T_camera_world, self.world))
             image_markers = depth_markers | (~with_depth & (errors <= p.max_reprojection_rms_px))
-            for k in np.flatnonzero(~with_depth & ~image_markers):
+            contradicting = ~with_depth & ~image_markers
+            if np.count_nonzero(contradicting) > np.count_nonzero(image_markers):
+                # More markers contradict the depth markers' pose than support it: the image outvotes a few
+                # markers' depth (a bad depth patch, a stale depth frame), so the image alone decides.
+                return self.pnp()
+            for k in np.flatnonzero(contradicting):
                 self.reject(k, f"{self.depth.reasons[k]}; reprojects {errors[k]:.1f} px off the depth markers' "
                                "pose")
         # The balance of image and depth noise changes slowly: start from the last frame's, refine it once.
@@ -917,15 +947,21 @@ class _Solve:
         except np.linalg.LinAlgError:
             refined = None
         if refined is None:
-            return horn
+            return self._horn_alone(horn, "fused: the refinement did not converge")
         (T_camera_world, T_world_camera), noise, nearest_z, reprojection, depth_rms = refined
         estimate = self._gate(T_world_camera, "fused", image_markers, residual_rms_m=depth_rms, nearest_z_m=nearest_z,
                               reprojection_rms_px=reprojection, finite=True)
         if not estimate:
-            return horn
+            return self._horn_alone(horn, estimate.reason)
         estimate.T_camera_world, estimate.every = T_camera_world, every_depth and horn.every
         self.noise = noise
         return estimate
+
+    def _horn_alone(self, horn: _Estimate, fused_reason: str) -> _Estimate | _Failure:
+        """Horn's pose where the fused one failed: only if it passes the image's gate itself. Depth and image
+        disagreeing is a reason to give no pose, not a PnP one (the image may be the wrong one)."""
+        gated = self._gate(horn.T_world_camera, "horn", horn.used, residual_rms_m=horn.residual_rms_m)
+        return gated if gated else _Failure(f"{fused_reason}; {gated.reason}")
 
     # --- gates ---------------------------------------------------------------------------------------
 
@@ -944,6 +980,9 @@ class _Solve:
             nearest_z_m = camera[..., 2].min()
         if nearest_z_m < p.min_z_m:
             return _Failure(f"{method}: pose puts markers behind the camera")
+        if residual_rms_m > p.max_residual_rms_m:  # NaN (PnP: no depth residual) passes
+            return _Failure(f"{method}: depth residual {residual_rms_m * 1000:.1f} mm RMS exceeds "
+                            f"{p.max_residual_rms_m * 1000:.0f} mm")
         reprojection = reprojection_rms_px
         if reprojection is None:
             offset = self.camera.undistorted_px(camera) - (self.pixels if len(camera) == len(used)

@@ -821,7 +821,8 @@ class TrackingMarkerDetector:
         if lost is not None:
             search = lost & self._search_due(ids)
             if search.any():
-                boxes = regions_around(corners[search], self.intrinsics.size, padding_px=self.params.padding_px,
+                boxes = regions_around(self._search_places(ids[search], corners[search]), self.intrinsics.size,
+                                       padding_px=self.params.padding_px,
                                        padding_fraction=self.params.padding_fraction)
                 more_ids, more_corners = self._detect(image, boxes)
                 new = ~_near_any(more_corners, found_corners)
@@ -857,6 +858,17 @@ class TrackingMarkerDetector:
         count = len(ids) + int(np.count_nonzero(remembered & (state.age == 0)))
         return (np.concatenate([ids, state.ids[remembered]]),
                 np.concatenate([corners, state.corners_px[remembered]]), count)
+
+    def _search_places(self, ids: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        """Where to look for lost markers: their expected corners and, for those seen recently, where they were last
+        seen too. A prediction that overshoots a fast head turn is wrong by more than the region's padding, while
+        the last place is wrong by one frame's motion."""
+        state = self._state
+        if len(state.ids) == 0:
+            return corners
+        row_of = {marker_id: row for row, marker_id in enumerate(state.ids.tolist())}
+        rows = [row_of[i] for i in ids.tolist() if i in row_of]
+        return np.concatenate([corners, state.corners_px[rows]]) if rows else corners
 
     def _search_due(self, ids: np.ndarray) -> np.ndarray:
         """Which expected markers the detector may look for in this frame (not backed off after misses)."""

@@ -69,6 +69,7 @@ _DUMMY_INTRINSICS_WARNING = ("the world camera has Pupil's dummy intrinsics (f =
 _R200_CORRECTION_ON_D400 = ("the depth correction is the thesis's R200 polynomial (Eq. 4.1), but the camera is {camera}: "
                             "it pulls depth in by 1-8 cm; choose none or your own gaze-robot fit-depth under "
                             "Parameters -> Depth correction")
+_HOST_SILENCE_S = 1.0  # the world loop silent this long: the daemon is told the tracker is gone
 _CLOCK_CHANGE_S = 0.05  # Pupil time moved against Unix time by more than this: T / time sync changed the timebase
 _LINK_SETTINGS = {"enabled", "robot_id", "tracker_id", "zenoh_connect", "zenoh_config_path"}
 _PIPELINE_SETTINGS = {"mode", "workspace_path", "blink_profile_path", "intersection_shape", "radius_m",
@@ -190,6 +191,8 @@ class Gaze_Robot_Control(Plugin):
         self._guard("removing the menu", self.remove_menu)
 
     def recent_events(self, events):
+        if self._link is not None:  # the loop runs (Player too, paused or playing): the link keeps the token
+            self._link.tick()
         self._guard("processing", self._recent_events, events)
 
     def on_notify(self, notification):
@@ -333,7 +336,8 @@ class Gaze_Robot_Control(Plugin):
             return
         from pupil_plugin.zenoh_link import ZenohLink  # zenoh only in the world process, only when enabled
 
-        self._link = ZenohLink(transport, self.settings.keys).start()
+        # Ticked every world-loop iteration: a hung loop withdraws the liveliness token and the daemon stops the arm.
+        self._link = ZenohLink(transport, self.settings.keys, host_silence_s=_HOST_SILENCE_S).start()
 
     # --- the loop -----------------------------------------------------------------------------------
 

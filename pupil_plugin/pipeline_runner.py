@@ -150,6 +150,14 @@ class PipelineRunner:
         with self._lock:
             if self._closed:
                 return
+            if kind == _WORLD and self.threaded:
+                # The worker is behind: only the newest frame is worth its time, and a waiting frame holds
+                # megabytes (colour and depth), so at most one waits. Eye inputs all stay.
+                for index, (waiting_kind, waiting) in enumerate(self._inbox):
+                    if waiting_kind == _WORLD:
+                        self._dropped.append(getattr(waiting, "t_pupil_s", math.nan))
+                        del self._inbox[index]
+                        break
             self._inbox.append((kind, item))
             self._lock.notify_all()
 
@@ -167,37 +175,37 @@ class PipelineRunner:
                     self._lock.wait()
                 if self._closed:
                     return
-                batch, self._inbox = self._inbox, []
-            worlds = [i for i, (kind, _) in enumerate(batch) if kind == _WORLD]
-            if len(worlds) > 1:  # behind: only the newest frame is worth the time
-                stale = set(worlds[:-1])
-                dropped = [getattr(batch[i][1], "t_pupil_s", math.nan) for i in worlds[:-1]]
-                batch = [item for i, item in enumerate(batch) if i not in stale]
-                with self._lock:
-                    self._dropped.extend(dropped)
+                batch, self._inbox = self._inbox, []  # holds one world frame at most (``_send``)
             self._run_batch(batch)
 
     def _run_batch(self, batch: list[tuple[str, object]]) -> None:
         if not batch:
             return
-        try:
-            for kind, item in batch:
+        # A pipeline bug must not take the host down, nor cost the rest of the batch: count it, say so, go on.
+        for kind, item in batch:
+            try:
                 if kind == _GAZE:
                     self.pipeline.add_gaze(item)
                 elif kind == _OPENNESS:
                     self.pipeline.add_eye_openness(item)
                 else:
                     self.pipeline.add_world_frame(item)
+            except Exception as exc:
+                self._record_fault(exc)
+        try:
             output = self.pipeline.process()
-        except Exception as exc:  # a pipeline bug must not take the host down; say so instead
-            with self._lock:
-                self._faults += 1
-                self._fault = f"{type(exc).__name__}: {exc}"[:500]
-                self._fault_trace = traceback.format_exc()
+        except Exception as exc:
+            self._record_fault(exc)
             return
         with self._lock:
             self._outbox.append(output)
             self._status = self.pipeline.status
+
+    def _record_fault(self, exc: Exception) -> None:
+        with self._lock:
+            self._faults += 1
+            self._fault = f"{type(exc).__name__}: {exc}"[:500]
+            self._fault_trace = traceback.format_exc()
 
     @property
     def fault_trace(self) -> str:

@@ -272,6 +272,7 @@ class _Capture:
         self._get_timestamp = get_timestamp
         self._on_status = on_status
         self._latest = None
+        self._latest_lock = threading.Lock()  # the newest pair and its event change together
         self._new = threading.Event()
         self._stop = threading.Event()
         self._mapper = TimestampMapper()
@@ -284,8 +285,9 @@ class _Capture:
 
     def take(self, timeout_s: float):
         if self._new.wait(timeout_s):
-            self._new.clear()
-            latest, self._latest = self._latest, None
+            with self._latest_lock:
+                self._new.clear()
+                latest, self._latest = self._latest, None
             return latest
         return None
 
@@ -351,13 +353,14 @@ class _Capture:
                     raise RuntimeError(f"aligned depth {units.shape} does not match colour {bgr.shape}")
                 depth_frame = DepthFrame(t, index, (units * unit_m).astype(np.float32), units, unit_m,
                                          self.intrinsics)
-            self._latest = (ColorFrame(t, index, bgr), depth_frame)
+            with self._latest_lock:
+                self._latest = (ColorFrame(t, index, bgr), depth_frame)
+                self._new.set()
             if not self.streaming:
                 self.streaming = True
                 depth_note = "no depth yet" if depth_frame is None else \
                     f"depth aligned ({depth_frame.depth_unit_m * 1000:g} mm units)"
                 self._on_status(f"{self.device_name}: {bgr.shape[1]}x{bgr.shape[0]} colour, {depth_note}")
-            self._new.set()
 
 
 class _DepthRecorder:

@@ -12,6 +12,11 @@ at once while no daemon listens, and the thread retries every ``retry_s``. While
 tracker's liveliness token (``gaze_robot/<robot>/tracker/<tracker>/alive``), which the daemon requires before it
 accepts goals; closing the link withdraws it, and the daemon stops the arm.
 
+The lease only catches a frozen *process*: this thread and Zenoh's keep a session alive while the host's own loop
+hangs (a deadlock, a blocking call), and then the menu's stop button is dead too. So a host that calls
+:meth:`ZenohLink.tick` every iteration of its loop may give ``host_silence_s``: when no tick has come for that
+long, the token is withdrawn (the daemon stops the arm) until ticks come again.
+
 Only channel subscribers are used, polled from the thread (no Zenoh callbacks, so interpreter exit never hangs
 on a callback thread; see ``zenoh.md`` §6.1).
 """
@@ -86,9 +91,12 @@ class ZenohLink:
     keys : TrackerKeys
     retry_s : float
         Wait between attempts to open the session.
+    host_silence_s : float or None
+        Withdraw the liveliness token while the host has not called :meth:`tick` for this long (None: never).
     """
 
-    def __init__(self, transport: TransportConfig, keys: TrackerKeys, *, retry_s: float = 2.0):
+    def __init__(self, transport: TransportConfig, keys: TrackerKeys, *, retry_s: float = 2.0,
+                 host_silence_s: float | None = None):
         if not isinstance(transport, TransportConfig):
             raise ValueError(f"transport must be a TransportConfig, got {type(transport).__name__}")
         if not isinstance(keys, TrackerKeys):
@@ -96,6 +104,10 @@ class ZenohLink:
         self.transport = transport
         self.keys = keys
         self.retry_s = float(retry_s)
+        if host_silence_s is not None and not (math.isfinite(host_silence_s) and host_silence_s > 0):
+            raise ValueError(f"host_silence_s must be a positive number of seconds or None, got {host_silence_s!r}")
+        self.host_silence_s = host_silence_s
+        self._host_tick_s = time.monotonic()
         self._cond = threading.Condition()
         self._status = LinkStatus()
         self._orders: deque = deque()
@@ -128,6 +140,10 @@ class ZenohLink:
             thread.join(timeout_s)
         with self._cond:
             self._thread = None
+
+    def tick(self) -> None:
+        """The host's loop ran (call it every iteration when ``host_silence_s`` is set; cheap, never blocks)."""
+        self._host_tick_s = time.monotonic()
 
     def send_goal(self, goal: GoalPose) -> None:
         self._order("goal", goal, GoalPose)
@@ -193,7 +209,7 @@ class ZenohLink:
                         self._sleep(self.retry_s)
                         continue
                 try:
-                    self._pump(entities)
+                    self._pump(session, entities)
                 except Exception as exc:  # a Zenoh error: start over with a fresh session
                     log.warning("gaze robot link: %s: %s; reconnecting", type(exc).__name__, exc)
                     self._update(connected=False, daemon_alive=False,
@@ -241,9 +257,10 @@ class ZenohLink:
         self._update(connected=True, detail="connected; waiting for the daemon's liveliness")
         return session, entities
 
-    def _pump(self, entities: dict) -> None:
+    def _pump(self, session, entities: dict) -> None:
         import zenoh
 
+        self._follow_the_host(session, entities)
         changes = {}
         alive = self._status.daemon_alive
         while (sample := entities["alive"].try_recv()) is not None:
@@ -292,6 +309,23 @@ class ZenohLink:
         with self._cond:
             if not self._orders and not self._latest and not self._stop:
                 self._cond.wait(_POLL_S)
+
+
+    def _follow_the_host(self, session, entities: dict) -> None:
+        """Withdraw the token while the host's loop is silent, declare it again once it runs."""
+        if self.host_silence_s is None:
+            return
+        silent_s = time.monotonic() - self._host_tick_s
+        if silent_s > self.host_silence_s and entities.get("token") is not None:
+            token, entities["token"] = entities["token"], None
+            token.undeclare()
+            log.error("gaze robot link: Pupil's world loop has not run for %.1f s; liveliness withdrawn (the daemon "
+                      "stops the arm)", silent_s)
+            self._update(detail=f"the host's loop stalled for {silent_s:.1f} s: liveliness withdrawn")
+        elif silent_s <= self.host_silence_s and entities.get("token") is None:
+            entities["token"] = session.liveliness().declare_token(self.keys.alive)
+            log.info("gaze robot link: the host's loop runs again; liveliness declared")
+            self._update(detail="connected; the host's loop runs again")
 
 
 def _close(session, entities) -> None:

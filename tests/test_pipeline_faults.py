@@ -195,6 +195,25 @@ def fed_gaze(stream: Stream) -> int:
     return sum(g["timestamp"] <= stream.world_t[-1] for g in stream.gaze)
 
 
+def test_without_world_frames_eye_inputs_are_handled_not_kept():
+    # The world camera stopped (unplugged, or Capture without one): eye inputs more than 2 s past the newest world
+    # frame are handled without one. Before, every one waited for the next frame: memory grew with the outage and
+    # the first frame back paid for all of it at once.
+    pipeline = Pipeline(PipelineConfig(workspace=load_workspace(default_workspace_path())))
+    statuses, waiting = 0, []
+    for i in range(1200):  # 20 s of gaze at 60 Hz, no world frame
+        t = T0_S + i / 60
+        pipeline.add_gaze({"topic": "gaze.3d.0.", "timestamp": t, "confidence": 0.9, "norm_pos": [0.5, 0.5],
+                           "gaze_point_3d": [0.0, 0.0, 1000.0], "gaze_normal_3d": [0.0, 0.0, 1.0],
+                           "eye_center_3d": [20.0, 0.0, 0.0]})
+        out = pipeline.process()
+        statuses += len(out.eye_statuses)
+        waiting.append(len(pipeline._queue))
+    assert max(waiting) <= 2 * 60 + 1  # the last 2 s at most
+    assert statuses == 1200 - waiting[-1]  # every handled sample has its status, none is lost
+    assert statuses + len(pipeline.process(flush=True).eye_statuses) == 1200
+
+
 def test_the_capture_plugin_says_the_eye_process_plugin_is_missing(tmp_path):
     """Pupil data arrives but no openness: the world plugin's menu names the missing eye plugin, no goal."""
     import pupil_host

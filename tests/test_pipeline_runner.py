@@ -109,6 +109,51 @@ def test_the_worker_drops_stale_frames_but_never_eye_samples():
     assert worlds(p) == sorted(worlds(p)) and not set(worlds(p)) & set(dropped)
 
 
+def test_while_the_worker_is_busy_at_most_one_frame_waits():
+    # A stalled step must not keep every camera frame (megabytes each) until the worker gets back.
+    release = threading.Event()
+
+    class Stalling(Recorder):
+        def process(self):
+            release.wait(10)
+            return PipelineOutput()
+
+    p = Stalling()
+    runner = PipelineRunner(p, threaded=True, hold_s=0.0)
+    runner.add_world_frame(frame(0.0))
+    deadline = time.monotonic() + 10
+    while not worlds(p) and time.monotonic() < deadline:  # the worker is inside the first step
+        time.sleep(0.005)
+    for i in range(1, 40):
+        runner.add_gaze({"timestamp": i / 30 + 0.001})
+        runner.add_world_frame(frame(i / 30))
+        assert sum(kind == "world" for kind, _ in runner._inbox) <= 1
+    dropped = list(runner.poll().dropped_frame_times_s)
+    release.set()
+    while worlds(p)[-1:] != [39 / 30] and time.monotonic() < deadline:
+        time.sleep(0.005)
+    runner.close()
+    assert worlds(p) == [0.0, 39 / 30] and dropped == [i / 30 for i in range(1, 39)]
+    assert [t for kind, t in p.calls if kind == "gaze"] == [i / 30 + 0.001 for i in range(1, 40)]  # every one
+
+
+def test_one_failing_input_costs_only_itself():
+    class FailsOnOneFrame(Recorder):
+        def add_world_frame(self, frame):
+            if frame.t_pupil_s == 1.0:
+                raise RuntimeError("bad frame")
+            super().add_world_frame(frame)
+
+    p = FailsOnOneFrame()
+    runner = PipelineRunner(p, threaded=False, hold_s=0.0)
+    runner.add_world_frame(frame(1.0))
+    runner.add_gaze({"timestamp": 1.01})
+    runner.add_world_frame(frame(1.1))  # one batch: the bad frame, the gaze after it, the next frame
+    out = runner.poll()
+    assert out.faults == 1 and "bad frame" in out.fault
+    assert p.calls == [("gaze", 1.01), ("world", 1.1)] and len(out.outputs) == 1
+
+
 def test_a_pipeline_exception_is_reported_and_the_next_input_processed():
     fail = threading.Event()
     fail.set()

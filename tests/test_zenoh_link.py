@@ -145,6 +145,42 @@ def test_daemon_liveliness_loss_is_seen_and_closing_withdraws_the_token(port):
         daemon.close()
 
 
+def test_a_host_loop_that_stops_ticking_withdraws_the_token_until_it_ticks_again(port):
+    # The lease sees a frozen process only; a hung host loop keeps the session alive, so the link watches it.
+    daemon = FakeDaemon(port)
+    cfg = TransportConfig.from_dict({"connect": [f"tcp/127.0.0.1:{port}"]}, role="tracker")
+    link = ZenohLink(cfg, KEYS, retry_s=0.1, host_silence_s=0.3).start()
+    try:
+        link.tick()
+        assert daemon.tracker_token_events(want=True) == KEYS.alive
+        for _ in range(20):  # a loop that runs keeps it
+            link.tick()
+            time.sleep(0.05)
+        assert daemon.tracker_token_events(timeout_s=0.2, want=False) is None
+        # No tick any more: withdrawn, and the status says why.
+        assert daemon.tracker_token_events(want=False) == KEYS.alive
+        assert link.wait_for(lambda s: "stalled" in s.detail, 5), link.status
+        link.tick()  # the loop runs again
+        assert daemon.tracker_token_events(want=True) == KEYS.alive
+    finally:
+        link.close()
+        daemon.close()
+
+
+def test_without_host_silence_the_token_needs_no_tick(port):
+    daemon = FakeDaemon(port)
+    link = link_for(port).start()
+    try:
+        assert daemon.tracker_token_events(want=True) == KEYS.alive
+        assert daemon.tracker_token_events(timeout_s=0.6, want=False) is None
+    finally:
+        link.close()
+        daemon.close()
+    with pytest.raises(ValueError, match="host_silence_s"):
+        ZenohLink(TransportConfig.from_dict({"connect": [f"tcp/127.0.0.1:{port}"]}, role="tracker"), KEYS,
+                  host_silence_s=0.0)
+
+
 def test_no_daemon_reports_why_and_connects_once_it_starts(port):
     link = link_for(port).start()
     daemon = None

@@ -51,6 +51,10 @@ from shared.messages import EyeStatus, GoalMethod, GoalPose, HeadsetPose
 __all__ = ["WorldFrame", "PipelineConfig", "PipelineStatus", "PipelineOutput", "Pipeline"]
 
 _WORLD, _OPENNESS, _GAZE = 0, 1, 2  # tie-break at equal timestamps: world first, then eye events
+#: Eye inputs wait for the world frame after them, so that everything is handled in time order; eye inputs this far
+#: past the newest world frame are handled without one. A world camera that stopped (unplugged, or Capture without
+#: one) would otherwise make the pipeline keep every eye sample, and then spend seconds on the backlog.
+_WORLD_SILENCE_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -170,6 +174,7 @@ class Pipeline:
         self._queue: list[tuple[float, int, int, object]] = []
         self._counter = 0
         self._newest_world_t = -math.inf
+        self._newest_eye_t = -math.inf  # newest gaze or openness input
         self._pending_gaze: list[GazeSample] = []
         self._last_pose_t: float | None = None
         self._T_world_camera: np.ndarray | None = None
@@ -221,7 +226,7 @@ class Pipeline:
 
     def process(self, *, flush: bool = False) -> PipelineOutput:
         """Handle every settled input (all of them with ``flush``) and return what came out."""
-        watermark = math.inf if flush else self._newest_world_t
+        watermark = math.inf if flush else max(self._newest_world_t, self._newest_eye_t - _WORLD_SILENCE_S)
         while self._queue and self._queue[0][0] <= watermark:
             t, kind, _, item = heapq.heappop(self._queue)
             if kind == _WORLD:
@@ -249,7 +254,7 @@ class Pipeline:
     def reset(self, reason: str = "reset") -> None:
         """Forget all state (a new recording, a seek in Player); pending commands are refused with ``reason``."""
         self._queue.clear()
-        self._newest_world_t = -math.inf
+        self._newest_world_t = self._newest_eye_t = -math.inf
         self._pending_gaze.clear()
         self._last_pose_t = None
         self._T_world_camera = None
@@ -264,6 +269,8 @@ class Pipeline:
     # --- internals --------------------------------------------------------------------------------
 
     def _push(self, t: float, kind: int, item) -> None:
+        if kind != _WORLD and t > self._newest_eye_t:
+            self._newest_eye_t = t
         self._counter += 1
         heapq.heappush(self._queue, (t, kind, self._counter, item))
 

@@ -49,6 +49,7 @@ _SECTIONS = ("robot", "zenoh", "safety", "sim", "kinova", "tracker")
 #: The state is published 10–50 times a second (ArmState's contract); the loop runs 10–500 Hz.
 _STATE_RATE_HZ = (10.0, 50.0)
 _CONTROL_RATE_HZ = (10.0, 500.0)
+_MIN_TIME_SCALE = 0.01  # slower than 1/100 of real time the sim arm would seem stalled to every check
 _MAX_TIME_SCALE = 100.0
 
 
@@ -275,8 +276,9 @@ def _sim(data: Mapping, where: str) -> SimSettings:
     values = _read(data, where, {"model": model, "time_scale": _number, "start_q_deg": _vector(6),
                                  "start_fingers": _vector(3)})
     settings = SimSettings(**values)
-    if not 0 < settings.time_scale <= _MAX_TIME_SCALE:
-        raise ConfigError(f"{where} time_scale must be in (0, {_MAX_TIME_SCALE:g}], got {settings.time_scale:g}")
+    if not _MIN_TIME_SCALE <= settings.time_scale <= _MAX_TIME_SCALE:
+        raise ConfigError(f"{where} time_scale must be in [{_MIN_TIME_SCALE:g}, {_MAX_TIME_SCALE:g}], "
+                          f"got {settings.time_scale:g}")
     if any(not 0.0 <= f <= 6800.0 for f in settings.start_fingers):
         raise ConfigError(f"{where} start_fingers must lie in [0, 6800], got {list(settings.start_fingers)}")
     if settings.start_q_deg is not None:

@@ -129,6 +129,7 @@ def test_unknown_keys_are_refused_naming_file_section_and_key(text, words):
      "z_max_m = 1", ["radius_m > 0"]),
     ("[sim]\nmodel = 'j2n7s300'", ["model", "j2n6s300"]),
     ("[sim]\ntime_scale = 0", ["time_scale"]),
+    ("[sim]\ntime_scale = 1e-300", ["time_scale must be in [0.01, 100]"]),
     ("[sim]\nstart_fingers = [0, 0, 7000]", ["start_fingers"]),
     ("[kinova]\ncall_timeout_s = 0", ["call_timeout_s must be positive"]),
     ("[kinova]\nhome_on_connect = 'yes'", ["home_on_connect", "true or false"]),

@@ -310,6 +310,6 @@ def transport_from_settings(settings: PluginSettings):
     if not isinstance(section, Mapping):
         return SettingsProblem(f"{path}: no [zenoh] table")
     try:
-        return TransportConfig.from_dict(section, role="tracker")
+        return TransportConfig.from_dict(section, role="tracker", base_dir=str(path.parent))
     except ValueError as exc:
         return SettingsProblem(f"{path} [zenoh]: {exc}")

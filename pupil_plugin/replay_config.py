@@ -181,7 +181,7 @@ def replay_config_from_dict(data: Mapping, *, source: str = "<memory>", base_dir
     replay = _table(data.get("replay", {}), source, "replay")
     _known(replay, source, "replay", ("openness",))
     openness = _choice(replay.get("openness", "auto"), source, "replay.openness", OPENNESS_SOURCES)
-    publish = _publish(data, source)
+    publish = _publish(data, source, base)
     tracker_id = pipeline.get("tracker_id", "tracker")
     try:
         return ReplayConfig(config, tracker_id=tracker_id, openness=openness, publish=publish, source=source)
@@ -338,7 +338,7 @@ def _depth_correction(data: Mapping, pipeline: Mapping, source: str, base: Path)
     return _construct(DepthCorrection, values, where, "depth_correction")
 
 
-def _publish(data: Mapping, source: str) -> PublishSettings:
+def _publish(data: Mapping, source: str, base: Path) -> PublishSettings:
     publish = _table(data.get("publish", {}), source, "publish")
     _known(publish, source, "publish", ("robot_id", "speed", "connect_timeout_s"))
     values = {}
@@ -349,7 +349,7 @@ def _publish(data: Mapping, source: str) -> PublishSettings:
             values[key] = _number(publish[key], source, f"publish.{key}")
     try:
         values["transport"] = TransportConfig.from_dict(_table(data.get("zenoh", {}), source, "zenoh"),
-                                                        role="tracker")
+                                                        role="tracker", base_dir=str(base))
         return PublishSettings(**values)
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None

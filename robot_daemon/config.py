@@ -333,7 +333,8 @@ def _tracker(data: Mapping, where: str) -> TrackerSettings:
 
 
 def config_from_dict(data: Mapping, *, source: str = "<dict>", base_dir: str = ".") -> DaemonConfig:
-    """Validate a parsed TOML document. ``base_dir`` resolves relative paths ([kinova] library_path).
+    """Validate a parsed TOML document. ``base_dir`` resolves relative paths ([kinova] library_path, the [zenoh]
+    certificate, key and password files).
 
     Raises
     ------
@@ -349,7 +350,7 @@ def config_from_dict(data: Mapping, *, source: str = "<dict>", base_dir: str = "
         robot = _robot(section["robot"], "[robot]")
         tracker = _tracker(section["tracker"], "[tracker]")
         try:
-            zenoh = TransportConfig.from_dict(section["zenoh"], role="daemon")
+            zenoh = TransportConfig.from_dict(section["zenoh"], role="daemon", base_dir=base_dir)
         except ValueError as e:
             text = str(e)
             raise ConfigError(f"[zenoh] {text.removeprefix('zenoh: ')}") from None

@@ -8,7 +8,6 @@ or a bug; systemd restarts it), 2 for a bad command line or config (a restart wo
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import math
 import os
@@ -153,13 +152,6 @@ def _check_config(config_path: str, config: DaemonConfig) -> int:
             log.error("invalid configuration: %s: %s", config_path, problem)
         return 2
     print(f"{config_path}: ok (robot {config.robot.robot_id}, backend {config.robot.backend})")
-    tls = config.zenoh.tls
-    paths = [] if tls is None else [getattr(tls, f.name) for f in dataclasses.fields(tls)]
-    relative = [path for path in paths if isinstance(path, str) and not os.path.isabs(path)]
-    if relative:
-        # The daemon hands these paths to Zenoh as written; under the shipped systemd unit the working directory is /.
-        print(f"  note: TLS paths {', '.join(relative)} were read relative to the working directory {os.getcwd()}; "
-              "the daemon reads them relative to its own working directory (/ under systemd): use absolute paths")
     return 0
 
 

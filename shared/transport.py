@@ -19,6 +19,7 @@ config works without the library.
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
@@ -226,8 +227,10 @@ class TransportConfig:
         raise ValueError(f"role must be one of {', '.join(ROLES)}, got {role!r}")
 
     @classmethod
-    def from_dict(cls, d: Mapping, *, role: str = "daemon") -> TransportConfig:
-        """Build from our config section (a dict from TOML); missing keys take ``defaults(role)``.
+    def from_dict(cls, d: Mapping, *, role: str = "daemon", base_dir: str | None = None) -> TransportConfig:
+        """Build from our config section (a dict from TOML); missing keys take ``defaults(role)``. ``base_dir``
+        (the config file's folder): relative certificate, key and password-file paths are resolved against it, not
+        against whatever the working directory is when Zenoh opens them (``/`` under systemd).
 
         Raises
         ------
@@ -243,8 +246,23 @@ class TransportConfig:
             section = d.get(name)
             if section is not None:
                 _reject_unknown(name, section, [f.name for f in fields(section_type)])
+                if base_dir is not None:
+                    section = {key: _resolved(value, base_dir) if key in _FILE_FIELDS else value
+                               for key, value in section.items()}
                 values[name] = section_type(**section)
         return cls(**values)
+
+
+_FILE_FIELDS = {f.name for f in fields(TlsConfig) if f.name.endswith(("_certificate", "_private_key"))} | {
+    "dictionary_file"}
+
+
+def _resolved(path, base_dir: str):
+    """``path`` made absolute against ``base_dir`` (``~`` expanded); anything not a string is left for the type
+    checks to name."""
+    if not isinstance(path, str) or not path:
+        return path
+    return os.path.normpath(os.path.join(base_dir, os.path.expanduser(path)))
 
 
 def zenoh_settings(cfg: TransportConfig) -> list[tuple[str, object]]:

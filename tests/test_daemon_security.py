@@ -6,6 +6,7 @@ tests/test_transport.py covers the transport side of every example (passwords, T
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import threading
@@ -112,17 +113,17 @@ def test_check_config_loads_the_certificates_as_the_start_would(tmp_path, certs,
         assert f"tls.{field}" in err and str(junk) in err and "is not a PEM certificate" in err, err
 
 
-def test_check_config_reads_relative_tls_paths_from_the_working_directory(tmp_path, certs, capsys, monkeypatch):
-    # Zenoh opens the paths as written, against the daemon's working directory (not the config file's folder).
+def test_relative_tls_paths_are_read_from_the_config_files_folder(tmp_path, certs, capsys, monkeypatch):
+    # As [kinova] library_path: relative to the config file, whatever the working directory (/ under systemd).
     config = tmp_path / "conf" / "daemon.toml"
     config.parent.mkdir()
-    config.write_text(example_text("daemon_mtls_acl.toml", free_port(), certs).replace(f"{certs}/", ""))
+    relative = os.path.relpath(certs, config.parent)
+    config.write_text(example_text("daemon_mtls_acl.toml", free_port(), certs).replace(f"{certs}/", f"{relative}/"))
+    from robot_daemon.config import load_config
     from robot_daemon.main import main
 
     monkeypatch.chdir(tmp_path)
-    assert main(["--config", str(config), "--check-config"]) == 2
-    assert "cannot read tls.root_ca_certificate: ca.pem" in capsys.readouterr().err
-    monkeypatch.chdir(certs)
-    assert main(["--config", str(config), "--check-config"]) == 0
-    out = capsys.readouterr().out
-    assert f"relative to the working directory {certs}" in out and "(/ under systemd)" in out
+    assert main(["--config", str(config), "--check-config"]) == 0, capsys.readouterr().err
+    tls = load_config(config).zenoh.tls
+    assert tls.root_ca_certificate == os.path.join(str(certs), "ca.pem")
+    assert os.path.isabs(tls.listen_certificate) and os.path.isabs(tls.listen_private_key)

@@ -145,6 +145,20 @@ def settings_of(cfg) -> dict:
 # --- configuration ----------------------------------------------------------------------------------
 
 
+def test_relative_file_paths_are_resolved_against_the_config_folder(tmp_path):
+    section = {"mode": "peer", "listen": ["tls/127.0.0.1:7448"],
+               "tls": {"root_ca_certificate": "certs/ca.pem", "listen_certificate": "/abs/daemon.pem",
+                       "listen_private_key": "../keys/daemon.key"},
+               "usrpwd": {"dictionary_file": "users.txt"}}
+    cfg = TransportConfig.from_dict(section, role="daemon", base_dir=str(tmp_path / "conf"))
+    assert cfg.tls.root_ca_certificate == str(tmp_path / "conf" / "certs" / "ca.pem")
+    assert cfg.tls.listen_certificate == "/abs/daemon.pem"  # absolute stays as written
+    assert cfg.tls.listen_private_key == str(tmp_path / "keys" / "daemon.key")
+    assert cfg.usrpwd.dictionary_file == str(tmp_path / "conf" / "users.txt")
+    as_written = TransportConfig.from_dict(section, role="daemon")  # no folder given: Zenoh's own reading
+    assert as_written.tls.root_ca_certificate == "certs/ca.pem"
+
+
 def test_daemon_defaults_listen_on_loopback_only():
     cfg = TransportConfig.from_dict({})
     assert cfg == TransportConfig.defaults("daemon")

@@ -91,6 +91,9 @@ def run(args: argparse.Namespace) -> int:
 
         out_dir = Path(args.out_dir)
         existed = out_dir.exists()
+        # Only a folder that held nothing may be emptied again: the refusal of a used one comes late (when the
+        # writer opens), after set-up steps that can fail too.
+        was_empty = not existed or (out_dir.is_dir() and not any(out_dir.iterdir()))
         try:
             result = record_scenario(scenario, out_dir, progress=progress)
         except FileExistsError as exc:
@@ -98,8 +101,10 @@ def run(args: argparse.Namespace) -> int:
             return 2
         except (ValueError, OSError, RuntimeError) as exc:
             # A half-written recording would pass for a short one: take back what this command wrote.
-            _remove_partial(out_dir, existed)
-            print(f"gaze-robot simulate: cannot write {out_dir}: {exc} (nothing was kept)", file=sys.stderr)
+            if was_empty:
+                _remove_partial(out_dir, existed)
+            print(f"gaze-robot simulate: cannot write {out_dir}: {exc}"
+                  f"{' (nothing was kept)' if was_empty else ''}", file=sys.stderr)
             return 1
     print(f"{result.rec_dir}: {scenario.name}, seed {scenario.seed}, {result.duration_s:.1f} s, "
           f"{result.eye_frames} eye frames, {result.world_frames} world frames, {len(scenario.commands)} commands, "
@@ -109,8 +114,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _remove_partial(out_dir: Path, existed: bool) -> None:
-    """Delete what a failed run wrote: the folder when this command created it, else its (new) contents — the
-    folder was empty before (``record_scenario`` refuses any other)."""
+    """Delete what a failed run wrote: the folder when this command created it, else its contents (the caller
+    knows it was empty before)."""
     if not existed:
         shutil.rmtree(out_dir, ignore_errors=True)
         return

@@ -116,3 +116,19 @@ def test_a_failed_recording_leaves_nothing_behind(tmp_path, capsys, monkeypatch,
     assert main(["simulate", "--scenario", "pick-and-place", str(out), *QUICK]) == 1
     assert "could not open an mp4v writer" in capsys.readouterr().err
     assert (out.exists() and list(out.iterdir()) == []) if existed else not out.exists()
+
+
+def test_a_failure_before_the_writer_opens_never_touches_a_used_folder(tmp_path, capsys, monkeypatch):
+    # The used folder is refused only when the writer opens; a set-up step failing before must not empty it.
+    from pupil_plugin.simulator import record
+
+    def fail_early(*args, **kwargs):
+        raise ValueError("a set-up check failed")
+
+    monkeypatch.setattr(record, "record_scenario", fail_early)
+    out = tmp_path / "rec"
+    out.mkdir()
+    (out / "thesis_data.txt").write_text("keep me")
+    assert main(["simulate", "--scenario", "pick-and-place", str(out), *QUICK]) == 1
+    assert "set-up check failed" in capsys.readouterr().err
+    assert (out / "thesis_data.txt").read_text() == "keep me"

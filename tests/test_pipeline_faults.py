@@ -196,22 +196,38 @@ def fed_gaze(stream: Stream) -> int:
 
 
 def test_without_world_frames_eye_inputs_are_handled_not_kept():
-    # The world camera stopped (unplugged, or Capture without one): eye inputs more than 2 s past the newest world
-    # frame are handled without one. Before, every one waited for the next frame: memory grew with the outage and
-    # the first frame back paid for all of it at once.
+    # The world camera stopped (unplugged, or Capture without one): beyond 1000 waiting eye inputs the oldest are
+    # handled without a frame, and gaze kept for the next frame is only what it could use. Before, every input
+    # waited for the next frame: memory grew with the outage and the first frame back paid for all of it at once.
     pipeline = Pipeline(PipelineConfig(workspace=load_workspace(default_workspace_path())))
-    statuses, waiting = 0, []
-    for i in range(1200):  # 20 s of gaze at 60 Hz, no world frame
-        t = T0_S + i / 60
+    statuses, waiting, pending = 0, [], []
+    for i in range(3000):  # 15 s of gaze at 200 Hz, no world frame
+        t = T0_S + i / 200
         pipeline.add_gaze({"topic": "gaze.3d.0.", "timestamp": t, "confidence": 0.9, "norm_pos": [0.5, 0.5],
                            "gaze_point_3d": [0.0, 0.0, 1000.0], "gaze_normal_3d": [0.0, 0.0, 1.0],
                            "eye_center_3d": [20.0, 0.0, 0.0]})
         out = pipeline.process()
         statuses += len(out.eye_statuses)
         waiting.append(len(pipeline._queue))
-    assert max(waiting) <= 2 * 60 + 1  # the last 2 s at most
-    assert statuses == 1200 - waiting[-1]  # every handled sample has its status, none is lost
-    assert statuses + len(pipeline.process(flush=True).eye_statuses) == 1200
+        pending.append(len(pipeline._pending_gaze))
+    assert max(waiting) == 1000 and max(pending) <= 0.2 * 200 + 1  # max_gaze_gap_s of gaze at most
+    assert statuses == 3000 - waiting[-1]  # every handled sample has its status, in order, none is lost
+    assert statuses + len(pipeline.process(flush=True).eye_statuses) == 3000
+
+
+def test_one_eye_input_from_the_future_does_not_reorder_the_rest(stream, undisturbed):
+    # A gaze datum stamped an hour ahead (a clock glitch) waits (the backstop counts inputs, it does not compare
+    # times) and changes no other output.
+    def future(pipeline, t):
+        if abs(t - (T0_S + 1.0)) < 1e-9:
+            pipeline.add_gaze(dict(stream.gaze[0], timestamp=T0_S + 3600.0))
+
+    result = run(stream, inject=future)
+    assert same_goals(result.goals, undisturbed.goals)
+    assert result.eye_statuses[:-1] == undisturbed.eye_statuses
+    # Each frame still meets the gaze of its own time (handled before it), not the gaze after it.
+    points = {t: s.gaze_point_world_m for t, s in result.status_after.items()}
+    assert points == {t: s.gaze_point_world_m for t, s in undisturbed.status_after.items()}
 
 
 def test_the_capture_plugin_says_the_eye_process_plugin_is_missing(tmp_path):

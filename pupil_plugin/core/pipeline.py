@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import heapq
 import math
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
@@ -51,10 +52,12 @@ from shared.messages import EyeStatus, GoalMethod, GoalPose, HeadsetPose
 __all__ = ["WorldFrame", "PipelineConfig", "PipelineStatus", "PipelineOutput", "Pipeline"]
 
 _WORLD, _OPENNESS, _GAZE = 0, 1, 2  # tie-break at equal timestamps: world first, then eye events
-#: Eye inputs wait for the world frame after them, so that everything is handled in time order; eye inputs this far
-#: past the newest world frame are handled without one. A world camera that stopped (unplugged, or Capture without
-#: one) would otherwise make the pipeline keep every eye sample, and then spend seconds on the backlog.
-_WORLD_SILENCE_S = 2.0
+#: Eye inputs wait for the world frame after them, so that everything is handled in time order; beyond this many
+#: waiting (about 2 s of Capture's two 200 Hz eyes and gaze, dozens of times what one frame interval brings) the
+#: oldest are handled without one. A world camera that stopped (unplugged, or Capture without one) would otherwise
+#: make the pipeline keep every eye sample, and then spend seconds on the backlog. A count, not a time: one eye
+#: input stamped in the future cannot make the order depend on how the host batched its inputs.
+_MAX_WAITING_INPUTS = 1000
 
 
 @dataclass(frozen=True)
@@ -174,8 +177,7 @@ class Pipeline:
         self._queue: list[tuple[float, int, int, object]] = []
         self._counter = 0
         self._newest_world_t = -math.inf
-        self._newest_eye_t = -math.inf  # newest gaze or openness input
-        self._pending_gaze: list[GazeSample] = []
+        self._pending_gaze: deque[GazeSample] = deque()
         self._last_pose_t: float | None = None
         self._T_world_camera: np.ndarray | None = None
         self._group_poses: dict[str, GroupPose] = {}
@@ -226,8 +228,8 @@ class Pipeline:
 
     def process(self, *, flush: bool = False) -> PipelineOutput:
         """Handle every settled input (all of them with ``flush``) and return what came out."""
-        watermark = math.inf if flush else max(self._newest_world_t, self._newest_eye_t - _WORLD_SILENCE_S)
-        while self._queue and self._queue[0][0] <= watermark:
+        watermark = math.inf if flush else self._newest_world_t
+        while self._queue and (self._queue[0][0] <= watermark or len(self._queue) > _MAX_WAITING_INPUTS):
             t, kind, _, item = heapq.heappop(self._queue)
             if kind == _WORLD:
                 self._on_world(item)
@@ -254,7 +256,7 @@ class Pipeline:
     def reset(self, reason: str = "reset") -> None:
         """Forget all state (a new recording, a seek in Player); pending commands are refused with ``reason``."""
         self._queue.clear()
-        self._newest_world_t = self._newest_eye_t = -math.inf
+        self._newest_world_t = -math.inf
         self._pending_gaze.clear()
         self._last_pose_t = None
         self._T_world_camera = None
@@ -269,8 +271,6 @@ class Pipeline:
     # --- internals --------------------------------------------------------------------------------
 
     def _push(self, t: float, kind: int, item) -> None:
-        if kind != _WORLD and t > self._newest_eye_t:
-            self._newest_eye_t = t
         self._counter += 1
         heapq.heappush(self._queue, (t, kind, self._counter, item))
 
@@ -376,7 +376,11 @@ class Pipeline:
         self._update_status(gaze_point_world_m=tuple(point_world), gaze_reason="")
 
     def _on_gaze(self, sample: GazeSample) -> None:
-        self._pending_gaze.append(sample)
+        pending = self._pending_gaze
+        pending.append(sample)
+        # Only gaze within max_gaze_gap_s of a frame is intersected with it: without frames nothing older is kept.
+        while pending[0].t_pupil_s < sample.t_pupil_s - self.config.max_gaze_gap_s:
+            pending.popleft()
         status, decisions = self.eye_events.add_gaze(sample)
         self._statuses.append(status)
         self._update_status(gaze_samples=self._status.gaze_samples + 1, fixating=status.is_fixating)

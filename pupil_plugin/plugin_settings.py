@@ -44,6 +44,9 @@ __all__ = [
 ]
 
 MODES = tuple(m.value for m in GoalMethod)
+#: Saved with the settings. Version 1 (no key) saved the depth correction's default, Eq. 4.1, as a list: such a
+#: list is read as "by camera", the default since version 2, so a D400 user's old session does not keep it.
+SETTINGS_VERSION = 2
 INTERSECTION_SHAPES = ("cone", "cylinder")
 _ENDPOINT_PROTOCOLS = ("tcp/", "tls/", "udp/", "quic/", "ws/", "unixsock-stream/")
 
@@ -211,6 +214,7 @@ class PluginSettings:
         # A list is what msgpack gives back: a saved and reloaded session compares equal.
         if self.depth_correction is not None:
             init["depth_correction"] = list(self.depth_correction)
+        init["settings_version"] = SETTINGS_VERSION
         return init
 
     def depth_coefficients(self, camera_name: str = "") -> tuple[float, ...]:
@@ -233,7 +237,9 @@ def settings_from_init_dict(init: Mapping) -> tuple[PluginSettings, tuple[str, .
     problems: list[str] = []
     if not isinstance(init, Mapping):
         return PluginSettings(), (f"settings must be a mapping, got {type(init).__name__}; using defaults",)
-    known = {f.name for f in fields(PluginSettings)}
+    if "settings_version" not in init and _is_thesis_list(init.get("depth_correction")):
+        init = {key: value for key, value in init.items() if key != "depth_correction"}  # version 1's default
+    known = {f.name for f in fields(PluginSettings)} | {"settings_version"}
     for key in init:
         if key not in known:
             problems.append(f"unknown setting {key!r} ignored")
@@ -246,6 +252,13 @@ def settings_from_init_dict(init: Mapping) -> tuple[PluginSettings, tuple[str, .
         except (ValueError, TypeError) as exc:
             problems.append(f"setting {f.name!r}: {exc}; using the default {getattr(PluginSettings(), f.name)!r}")
     return settings, tuple(problems)
+
+
+def _is_thesis_list(value) -> bool:
+    try:
+        return isinstance(value, (list, tuple)) and tuple(float(v) for v in value) == THESIS_DEPTH_COEFFICIENTS
+    except (TypeError, ValueError, OverflowError):
+        return False
 
 
 @dataclass(frozen=True)

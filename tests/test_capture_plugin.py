@@ -477,7 +477,9 @@ def test_by_default_a_d400_gets_no_correction_once_its_name_is_known(hosts, sess
 def test_a_d400_with_the_thesis_r200_correction_is_warned_about_until_it_is_changed(hosts, session):
     world, _eye = hosts
     world.g_pool.capture.device_name = "Intel RealSense D435"
-    plugin = world.add(Gaze_Robot_Control, dict(INLINE, depth_correction=list(THESIS_DEPTH_COEFFICIENTS)))
+    # Chosen explicitly (a session of this version: one of version 1 held Eq. 4.1 as its default).
+    plugin = world.add(Gaze_Robot_Control, dict(INLINE, depth_correction=list(THESIS_DEPTH_COEFFICIENTS),
+                                                settings_version=2))
     frame, depth = session.world_frame(0)
     world.step(frame=frame, depth_frame=depth)
     assert "R200 polynomial" in plugin.status_lines()["settings"]

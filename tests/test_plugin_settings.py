@@ -106,6 +106,13 @@ def test_depth_correction_defaults_to_the_camera_and_survives_a_saved_session():
     assert saved["depth_correction"] is None and settings_from_init_dict(saved) == (default, ())
     s = PluginSettings(depth_correction=[0.002, 0.99, 0.01])
     assert s.depth_coefficients("Intel RealSense D435") == (0.002, 0.99, 0.01)  # a chosen one holds on any camera
+    # A session saved before "by camera" (no settings_version) holds its default, Eq. 4.1, as a list: by camera now.
+    old = {"mode": "closest_marker", "depth_correction": [-0.0158, 0.0798, 0.8361, 0.0933]}
+    assert settings_from_init_dict(old) == (PluginSettings(mode="closest_marker"), ())
+    chosen = dict(old, settings_version=2)  # this version's session: an explicit choice is kept
+    assert settings_from_init_dict(chosen)[0].depth_correction == THESIS_DEPTH_COEFFICIENTS
+    custom = {"depth_correction": [0.002, 0.99, 0.01]}  # any other polynomial from an old session is kept
+    assert settings_from_init_dict(custom)[0].depth_correction == (0.002, 0.99, 0.01)
     assert s.depth_correction == (0.002, 0.99, 0.01)
     saved = msgpack.unpackb(msgpack.packb(s.to_init_dict(), use_bin_type=True), raw=False)  # as Pupil saves it
     assert saved == s.to_init_dict() and saved["depth_correction"] == [0.002, 0.99, 0.01]

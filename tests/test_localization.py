@@ -316,6 +316,7 @@ def test_smoothing_follows_a_steady_turn_without_restarting(renderer):
         T = T0.copy()
         T[:3, :3] = T0[:3, :3] @ cv2.Rodrigues(np.array([0.0, np.radians(30.0 * t), 0.0]))[0]
         estimate = LocalizationResult(T, t, "fused", 0.0, 0.0, (), (), MarkerDetections.empty(), np.zeros((0, 4, 3)))
+        localizer._remember(estimate)  # what update() does with an estimate, before smoothing it
         out = localizer._smooth(estimate)
         restarts += not out.smoothed
         lags.append(np.degrees(rotation_angle_between(out.T_world_camera[:3, :3], T[:3, :3])))

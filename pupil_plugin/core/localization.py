@@ -322,7 +322,6 @@ class HeadsetLocalizer:
         )
         self._raw: list[_Pose] = []  # the last two raw poses, oldest first
         self._smoothed: _Pose | None = None
-        self._smoothing_raw: _Pose | None = None  # the raw pose the smoothing last saw
         self._noise: _Noise | None = None  # the fused refinement's current estimate of image and depth noise
         self._T_camera_world: np.ndarray | None = None  # the inverse of the last estimate's raw pose, if known
         # What depends only on the map, the camera and the parameters, once: the per-frame work is on a few
@@ -355,7 +354,7 @@ class HeadsetLocalizer:
         """Forget the past: the next frame is searched in full and nothing is smoothed."""
         self.detector.reset()
         self._raw = []
-        self._smoothed = self._smoothing_raw = None
+        self._smoothed = None
         self._noise = None
 
     # --- the frame -----------------------------------------------------------------------------------
@@ -606,10 +605,10 @@ class HeadsetLocalizer:
         if tau == 0:
             return estimate
         raw = estimate.T_world_camera
-        previous, last_raw = self._smoothed, self._smoothing_raw
-        self._smoothing_raw = _Pose(raw, estimate.t_pupil_s)
-        # A jump is judged against the last raw pose: the smoothed pose lags a steady head turn by its rate × tau,
-        # which would read as a jump every few frames.
+        previous = self._smoothed
+        # A jump is judged against the last raw pose (``_remember`` has just added this one): the smoothed pose lags
+        # a steady head turn by its rate × tau, which would read as a jump every few frames.
+        last_raw = self._raw[-2] if len(self._raw) == 2 else None
         if previous is None or last_raw is None or not self._continues(last_raw, raw, estimate.t_pupil_s):
             self._smoothed = _Pose(raw, estimate.t_pupil_s)
             return estimate
@@ -960,6 +959,9 @@ class _Solve:
     def _horn_alone(self, horn: _Estimate, fused_reason: str) -> _Estimate | _Failure:
         """Horn's pose where the fused one failed: only if it passes the image's gate itself. Depth and image
         disagreeing is a reason to give no pose, not a PnP one (the image may be the wrong one)."""
+        across = _spread_across_main_line(self.world[horn.used])
+        if across < self.params.min_horn_spread_m:
+            return _Failure(f"{fused_reason}; horn: its markers lie in a row")
         gated = self._gate(horn.T_world_camera, "horn", horn.used, residual_rms_m=horn.residual_rms_m)
         return gated if gated else _Failure(f"{fused_reason}; {gated.reason}")
 

@@ -18,8 +18,9 @@ import sys
 from pathlib import Path
 
 #: Exit codes: 0 written, 1 the fit failed (the reason is printed), 2 the recording or an option is unusable (the
-#: output file included: an existing file is kept unless --force; checked before the eye video is read).
-EXIT_OK, EXIT_NO_FIT, EXIT_BAD_INPUT = 0, 1, 2
+#: output file included: an existing file is kept unless --force; checked before the eye video is read), 3 the
+#: fitted profile could not be written.
+EXIT_OK, EXIT_NO_FIT, EXIT_BAD_INPUT, EXIT_WRITE_FAILED = 0, 1, 2, 3
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -129,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         path = save_blink_profile(fit.profile, Path(args.out), overwrite=args.force)
     except ProfileError as exc:
-        return _fail(EXIT_NO_FIT, str(exc))
+        return _fail(EXIT_WRITE_FAILED, str(exc))
     p = fit.profile
     singles = [r for r in fit.cue_results if r.cue.kind == "blink"]
     doubles = [r for r in fit.cue_results if r.cue.kind == "double_blink"]

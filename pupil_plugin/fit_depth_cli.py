@@ -27,8 +27,9 @@ import sys
 from pathlib import Path
 
 #: Exit codes: 0 fitted, 1 the captures cannot determine the polynomial, 2 an input is unusable (the ``--out`` file
-#: included: an existing one is kept unless ``--force``; checked before the captures are read).
-EXIT_OK, EXIT_NO_FIT, EXIT_BAD_INPUT = 0, 1, 2
+#: included: an existing one is kept unless ``--force``; checked before the captures are read), 3 the fit could not
+#: be written (it is printed all the same).
+EXIT_OK, EXIT_NO_FIT, EXIT_BAD_INPUT, EXIT_WRITE_FAILED = 0, 1, 2, 3
 #: A TOML table name as ``--section`` may give it: bare keys (letters, digits, ``_``, ``-``), dotted for a sub-table.
 _TOML_TABLE = re.compile(r"[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*")
 
@@ -66,12 +67,11 @@ class _BadInput(Exception):
 
 def _check_out(path: Path, *, overwrite: bool) -> None:
     """Refuse an ``--out`` the snippet could not be written to, before any capture is read."""
-    if path.is_dir():
-        raise _BadInput(f"--out {path} is a folder; name a file in it")
-    if not path.parent.is_dir():
-        raise _BadInput(f"--out {path}: the folder {path.parent} does not exist")
-    if path.exists() and not overwrite:
-        raise _BadInput(f"--out {path} already exists; choose another file, or --force replaces it")
+    from pupil_plugin.core.output_file import output_file_problem
+
+    problem = output_file_problem(path, overwrite=overwrite)
+    if problem:
+        raise _BadInput(f"--out {problem}" + (" (--force replaces it)" if path.is_file() else ""))
 
 
 def _frames_of(source: str, depth_unit_m: float, notes: list[str]):
@@ -212,7 +212,7 @@ def run(args) -> int:
             Path(args.out).write_text(snippet)
         except OSError as exc:
             print(f"fit-depth: cannot write {args.out}: {exc}", file=sys.stderr)
-            return EXIT_NO_FIT
+            return EXIT_WRITE_FAILED
         print(f"wrote {args.out}")
         if args.section == "depth_correction":
             print("a replay config takes it pasted as it is, or named as [pipeline] depth_correction = \"<file>\"")

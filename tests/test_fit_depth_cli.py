@@ -54,6 +54,20 @@ def test_a_dotted_section_is_a_table_name(pairs, tmp_path):
     assert "coefficients" in tomllib.loads((tmp_path / "c.toml").read_text())["camera"]["depth-2"]
 
 
+def test_a_write_that_fails_after_the_fit_has_its_own_exit_status_and_the_fit_is_printed(pairs, tmp_path, capsys,
+                                                                                        monkeypatch):
+    from pathlib import Path
+
+    def full_disk(self, *args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    assert main(["--pairs", str(pairs), "--out", str(tmp_path / "depth_correction.toml")]) == \
+        fit_depth_cli.EXIT_WRITE_FAILED == 3
+    captured = capsys.readouterr()
+    assert "No space left" in captured.err and "-0.0158195" in captured.out  # the coefficients are not lost
+
+
 def test_an_existing_out_file_is_kept_unless_force(pairs, tmp_path, capsys):
     out = tmp_path / "depth_correction.toml"
     out.write_text("precious")

@@ -30,6 +30,7 @@ from pupil_plugin.core.blink_detector import Blink, BlinkDetector, BlinkParams
 from pupil_plugin.core.command_gate import GateParams
 from pupil_plugin.core.eye_openness import OpennessParams, OpennessSample, refilter_openness
 from pupil_plugin.core.fixation_detector import FixationParams
+from pupil_plugin.core.output_file import output_file_problem
 from pupil_plugin.recording.problems import DecodeError
 
 __all__ = [
@@ -125,17 +126,10 @@ def check_profile_destination(path, *, overwrite: bool = False) -> Path:
     Refused: a folder, a file whose folder does not exist (or is not a writable folder), and an existing file
     unless ``overwrite`` (a profile fitted from a long calibration session is not replaced by accident).
     """
-    path = Path(path)
-    if path.is_dir():
-        raise ProfileError(f"cannot write the blink profile to {path}: it is a folder; name a file in it")
-    folder = path.parent
-    if not folder.is_dir():
-        raise ProfileError(f"cannot write the blink profile {path}: the folder {folder} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise ProfileError(f"cannot write the blink profile {path}: the folder {folder} is not writable")
-    if path.exists() and not overwrite:
-        raise ProfileError(f"{path} already exists; choose another file or allow overwriting it")
-    return path
+    problem = output_file_problem(path, overwrite=overwrite)
+    if problem:
+        raise ProfileError(f"cannot write the blink profile: {problem}")
+    return Path(path)
 
 
 def save_blink_profile(profile: BlinkProfile, path, *, overwrite: bool = False) -> Path:

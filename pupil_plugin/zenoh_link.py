@@ -107,7 +107,7 @@ class ZenohLink:
         if host_silence_s is not None and not (math.isfinite(host_silence_s) and host_silence_s > 0):
             raise ValueError(f"host_silence_s must be a positive number of seconds or None, got {host_silence_s!r}")
         self.host_silence_s = host_silence_s
-        self._host_tick_s = time.monotonic()
+        self._host_tick_s: float | None = None  # monotonic time of the host's last tick; None before the first
         self._cond = threading.Condition()
         self._status = LinkStatus()
         self._orders: deque = deque()
@@ -313,7 +313,7 @@ class ZenohLink:
 
     def _follow_the_host(self, session, entities: dict) -> None:
         """Withdraw the token while the host's loop is silent, declare it again once it runs."""
-        if self.host_silence_s is None:
+        if self.host_silence_s is None or self._host_tick_s is None:  # the host's loop has not started yet
             return
         silent_s = time.monotonic() - self._host_tick_s
         if silent_s > self.host_silence_s and entities.get("token") is not None:

@@ -149,14 +149,13 @@ def test_a_host_loop_that_stops_ticking_withdraws_the_token_until_it_ticks_again
     # The lease sees a frozen process only; a hung host loop keeps the session alive, so the link watches it.
     daemon = FakeDaemon(port)
     cfg = TransportConfig.from_dict({"connect": [f"tcp/127.0.0.1:{port}"]}, role="tracker")
-    link = ZenohLink(cfg, KEYS, retry_s=0.1, host_silence_s=0.3).start()
+    link = ZenohLink(cfg, KEYS, retry_s=0.1, host_silence_s=1.0).start()
     try:
-        link.tick()
         assert daemon.tracker_token_events(want=True) == KEYS.alive
-        for _ in range(20):  # a loop that runs keeps it
+        assert daemon.tracker_token_events(timeout_s=1.5, want=False) is None  # before the first tick: kept
+        for _ in range(30):  # a loop that runs keeps it (ticks 0.05 s apart, far inside the 1 s)
             link.tick()
-            time.sleep(0.05)
-        assert daemon.tracker_token_events(timeout_s=0.2, want=False) is None
+            assert daemon.tracker_token_events(timeout_s=0.05, want=False) is None
         # No tick any more: withdrawn, and the status says why.
         assert daemon.tracker_token_events(want=False) == KEYS.alive
         assert link.wait_for(lambda s: "stalled" in s.detail, 5), link.status

@@ -103,7 +103,7 @@ def test_the_demo_sends_both_pick_and_place_goals_and_the_arm_reaches_them(tmp_p
 
 
 @pytest.mark.parametrize("option, value, says", [
-    ("--arm-time-scale", "1000", "time_scale must be in (0, 100]"), ("--arm-time-scale", "nan", "finite"),
+    ("--arm-time-scale", "1000", "time_scale must be in [0.01, 100]"), ("--arm-time-scale", "nan", "finite"),
     ("--arm-time-scale", "0", "time_scale must be in"), ("--seed", "-1", "must be in [0, 2**63 - 1]"),
     ("--world-fps", "1e-6", "must be in"),
 ])

@@ -92,7 +92,8 @@ class ZenohLink:
     retry_s : float
         Wait between attempts to open the session.
     host_silence_s : float or None
-        Withdraw the liveliness token while the host has not called :meth:`tick` for this long (None: never).
+        Withdraw the liveliness token while the host has not called :meth:`tick` for this long, counted from its
+        first tick (None: never).
     """
 
     def __init__(self, transport: TransportConfig, keys: TrackerKeys, *, retry_s: float = 2.0,

@@ -228,6 +228,18 @@ def test_a_few_markers_depth_does_not_outvote_the_image_of_the_others(frames):
     assert translation < 0.005 and rotation < 0.2
 
 
+def test_horn_does_not_stand_in_for_a_failed_fused_pose_on_markers_in_a_row(frames, monkeypatch):
+    # The fused refinement fails (forced here); Horn's own pose of two markers side by side is not trusted instead.
+    from pupil_plugin.core import localization
+
+    monkeypatch.setattr(localization, "_refine", lambda *args, **kwargs: None)
+    row = HeadsetLocalizer(subset_map([3, 4]), INTRINSICS).update(frames[0].bgr, frames[0].depth_m, 0.0)
+    assert isinstance(row, NoEstimate) and "did not converge" in row.reason and "in a row" in row.reason
+    spread = HeadsetLocalizer(subset_map([3, 5, 8, 10]), INTRINSICS).update(frames[0].bgr, frames[0].depth_m, 0.0)
+    assert spread and spread.method == "horn"  # spread out: Horn's pose, gated by the image, stands in
+    assert errors(spread, frames[0].T_world_camera)[0] < 0.01
+
+
 def test_horn_leaves_markers_in_a_row_to_pnp(frames):
     # Depth of two markers side by side fixes the rotation about their row only over a 5.6 cm lever arm.
     localizer = HeadsetLocalizer(subset_map([3, 4]), INTRINSICS, LocalizerParams(method="horn"))

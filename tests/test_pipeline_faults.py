@@ -99,8 +99,9 @@ class Run:
 
 
 def run(stream: Stream, *, mode: str = "closest_marker", openness: bool = True, depth_for=None,
-        inject=None, prepare: bool = False) -> Run:
-    """Feed the stream as a live host does: per world frame, the eye samples up to it, then the frame.
+        inject=None, prepare: bool = False, lead_s: float = 0.0) -> Run:
+    """Feed the stream as a live host does: per world frame, the eye samples up to it (``lead_s`` past it: a host
+    whose frames arrive later than the eye data), then the frame.
 
     ``depth_for(t)`` replaces the frame's depth; ``inject(pipeline, t)`` adds inputs just before frame ``t``;
     ``prepare`` calls ``Pipeline.prepare`` with the camera first.
@@ -112,10 +113,10 @@ def run(stream: Stream, *, mode: str = "closest_marker", openness: bool = True, 
     samples = stream.openness if openness else []
     o = g = 0
     for t in stream.world_t:
-        while o < len(samples) and samples[o].t_pupil_s <= t:
+        while o < len(samples) and samples[o].t_pupil_s <= t + lead_s:
             pipeline.add_eye_openness(samples[o])
             o += 1
-        while g < len(stream.gaze) and stream.gaze[g]["timestamp"] <= t:
+        while g < len(stream.gaze) and stream.gaze[g]["timestamp"] <= t + lead_s:
             pipeline.add_gaze(stream.gaze[g])
             g += 1
         if inject is not None:
@@ -215,19 +216,22 @@ def test_without_world_frames_eye_inputs_are_handled_not_kept():
     assert statuses + len(pipeline.process(flush=True).eye_statuses) == 3000
 
 
-def test_one_eye_input_from_the_future_does_not_reorder_the_rest(stream, undisturbed):
-    # A gaze datum stamped an hour ahead (a clock glitch) waits (the backstop counts inputs, it does not compare
-    # times) and changes no other output.
+def test_one_eye_input_from_the_future_does_not_reorder_the_rest(stream):
+    # Eye data arriving 0.1 s ahead of the frames (more than a frame interval, as Capture's runner and Player's gaze
+    # window can deliver it), and one gaze datum stamped an hour ahead (a clock glitch). A time-based backstop let
+    # that datum hand every later eye input over before its frame (most frames then met later gaze); the
+    # count-based one lets it wait and changes no other output.
     def future(pipeline, t):
         if abs(t - (T0_S + 1.0)) < 1e-9:
             pipeline.add_gaze(dict(stream.gaze[0], timestamp=T0_S + 3600.0))
 
-    result = run(stream, inject=future)
-    assert same_goals(result.goals, undisturbed.goals)
-    assert result.eye_statuses[:-1] == undisturbed.eye_statuses
+    reference = run(stream, lead_s=0.1)
+    result = run(stream, inject=future, lead_s=0.1)
+    assert same_goals(result.goals, reference.goals)
+    assert result.eye_statuses[:-1] == reference.eye_statuses
     # Each frame still meets the gaze of its own time (handled before it), not the gaze after it.
     points = {t: s.gaze_point_world_m for t, s in result.status_after.items()}
-    assert points == {t: s.gaze_point_world_m for t, s in undisturbed.status_after.items()}
+    assert points == {t: s.gaze_point_world_m for t, s in reference.status_after.items()}
 
 
 def test_the_capture_plugin_says_the_eye_process_plugin_is_missing(tmp_path):

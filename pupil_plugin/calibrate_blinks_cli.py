@@ -102,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         check_profile_destination(args.out, overwrite=args.force)
     except ProfileError as exc:
-        return _fail(EXIT_BAD_INPUT, f"-o: {exc}" + (" (--force replaces it)" if Path(args.out).is_file() else ""))
+        hint = " (--force replaces it)" if Path(args.out).is_file() and not args.force else ""
+        return _fail(EXIT_BAD_INPUT, f"-o: {exc}{hint}")
     try:
         recording = PupilRecording(args.recording)
     except RecordingError as exc:

@@ -71,7 +71,7 @@ def _check_out(path: Path, *, overwrite: bool) -> None:
 
     problem = output_file_problem(path, overwrite=overwrite)
     if problem:
-        raise _BadInput(f"--out {problem}" + (" (--force replaces it)" if path.is_file() else ""))
+        raise _BadInput(f"--out {problem}" + (" (--force replaces it)" if path.is_file() and not overwrite else ""))
 
 
 def _frames_of(source: str, depth_unit_m: float, notes: list[str]):
@@ -208,10 +208,12 @@ def run(args) -> int:
                f"({fit.true_m.min():.2f}-{fit.true_m.max():.2f} m), RMS residual {fit.rms_m * 1000:.2f} mm")
     snippet = fit.correction.to_toml(section=args.section, comment=comment)
     if args.out:
+        from pupil_plugin.core.output_file import OutputFileError, write_output_file
+
         try:
-            Path(args.out).write_text(snippet)
-        except OSError as exc:
-            print(f"fit-depth: cannot write {args.out}: {exc}", file=sys.stderr)
+            write_output_file(args.out, snippet, overwrite=args.force)
+        except OutputFileError as exc:
+            print(f"fit-depth: {exc}", file=sys.stderr)
             return EXIT_WRITE_FAILED
         print(f"wrote {args.out}")
         if args.section == "depth_correction":

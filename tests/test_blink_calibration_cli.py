@@ -172,3 +172,20 @@ def test_an_existing_profile_is_kept_unless_force(annotated, tmp_path, capsys):
     assert main(["calibrate-blinks", str(annotated), "-o", str(out), "--force", "--quiet"]) == 0
     load_blink_profile(out)
     assert [p.name for p in tmp_path.iterdir()] == ["alice.json"]  # no partial file left beside it
+
+
+def test_a_profile_that_cannot_be_written_after_the_fit_exits_3_and_keeps_the_old_one(annotated, tmp_path, capsys,
+                                                                                      monkeypatch):
+    import os
+
+    out = tmp_path / "alice.json"
+    out.write_text("precious")
+
+    def full_disk(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    assert main(["calibrate-blinks", str(annotated), "-o", str(out), "--force", "--quiet"]) == 3
+    assert "No space left" in capsys.readouterr().err
+    monkeypatch.undo()
+    assert out.read_text() == "precious" and [p.name for p in tmp_path.iterdir()] == ["alice.json"]

@@ -61,11 +61,26 @@ def test_a_write_that_fails_after_the_fit_has_its_own_exit_status_and_the_fit_is
     def full_disk(self, *args, **kwargs):
         raise OSError(28, "No space left on device")
 
+    out = tmp_path / "depth_correction.toml"
+    out.write_text("the previous fit")
     monkeypatch.setattr(Path, "write_text", full_disk)
-    assert main(["--pairs", str(pairs), "--out", str(tmp_path / "depth_correction.toml")]) == \
-        fit_depth_cli.EXIT_WRITE_FAILED == 3
+    assert main(["--pairs", str(pairs), "--out", str(out), "--force"]) == fit_depth_cli.EXIT_WRITE_FAILED == 3
     captured = capsys.readouterr()
     assert "No space left" in captured.err and "-0.0158195" in captured.out  # the coefficients are not lost
+    monkeypatch.undo()
+    assert out.read_text() == "the previous fit"  # written beside it, then renamed: a failed write keeps it
+
+
+def test_an_out_folder_that_cannot_be_written_is_refused_before_the_fit(pairs, tmp_path, capsys, monkeypatch):
+    import os
+
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: False if str(path) == str(folder) else real_access(path, mode))
+    assert main(["--pairs", str(pairs), "--out", str(folder / "depth.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "is not writable" in err and "--force" not in err  # the hint is for an existing file only
 
 
 def test_an_existing_out_file_is_kept_unless_force(pairs, tmp_path, capsys):

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections import Counter
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -30,7 +29,7 @@ from pupil_plugin.core.blink_detector import Blink, BlinkDetector, BlinkParams
 from pupil_plugin.core.command_gate import GateParams
 from pupil_plugin.core.eye_openness import OpennessParams, OpennessSample, refilter_openness
 from pupil_plugin.core.fixation_detector import FixationParams
-from pupil_plugin.core.output_file import output_file_problem
+from pupil_plugin.core.output_file import OutputFileError, output_file_problem, write_output_file
 from pupil_plugin.recording.problems import DecodeError
 
 __all__ = [
@@ -135,15 +134,10 @@ def check_profile_destination(path, *, overwrite: bool = False) -> Path:
 def save_blink_profile(profile: BlinkProfile, path, *, overwrite: bool = False) -> Path:
     """Write ``profile`` as JSON; raises :class:`ProfileError` (see :func:`check_profile_destination`, or the
     write failed). The file is replaced whole (written beside it, then renamed): a failed write keeps the old one."""
-    path = check_profile_destination(path, overwrite=overwrite)
-    partial = path.with_name(f".{path.name}.partial")
     try:
-        partial.write_text(json.dumps(profile_to_dict(profile), indent=2) + "\n", encoding="utf-8")
-        os.replace(partial, path)
-    except OSError as exc:
-        partial.unlink(missing_ok=True)
-        raise ProfileError(f"cannot write the blink profile {path}: {exc.strerror or exc}") from exc
-    return path
+        return write_output_file(path, json.dumps(profile_to_dict(profile), indent=2) + "\n", overwrite=overwrite)
+    except OutputFileError as exc:
+        raise ProfileError(f"cannot write the blink profile: {exc}") from exc
 
 
 def load_blink_profile(path) -> BlinkProfile:

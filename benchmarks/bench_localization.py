@@ -6,7 +6,7 @@ Run ``python -m benchmarks.bench_localization`` (speed and accuracy, a few minut
 step costs without the depth stage or with fewer samples.
 
 Speed (``measure_speed``): a simulated head sways in front of the thesis table at 2 m (other scenes: it turns
-between targets; a noisier image); for every frame, in the same loop, the baseline is one
+between targets, 0.8 s each, and faster, 0.6 s each with two targets beyond the table; a noisier image); for every frame, in the same loop, the baseline is one
 ``ArucoDetector.detectMarkers`` call on the whole colour image (OpenCV's default parameters, the workspace
 dictionary) and ours is the whole localisation step, ``HeadsetLocalizer.update(bgr, depth, t)``: detection, depth
 planes, the pose. Printed: median, p95 and mean of ours, median and p95 of the baseline, the ratio of medians
@@ -60,10 +60,15 @@ def _frames(resolution, n, *, head="sway", blur_sigma_px=0.0, image_noise_std=2.
     rest = default_head_pose(2.0)
     if head == "sway":
         motion = SwayingHead(rest, rng=np.random.default_rng(seed))
-    else:  # turns between the table's corners and centre, 0.8 s each
+    elif head == "look-around":  # turns between the table's corners and centre, 0.8 s each
         eye = rest[:3, 3]
         targets = [(-0.6, -0.1, 0.0), (0.6, -0.1, 0.0), (0.6, -0.6, 0.0), (-0.6, -0.6, 0.0), (0.0, -0.3, 0.0)]
         motion = LookAroundHead(eye, tuple((1.0 * i, t) for i, t in enumerate(targets)))
+    else:  # "fast look-around": 0.6 s per target, two of them beyond the table, so markers leave and re-enter
+        eye = rest[:3, 3]
+        targets = [(-0.6, -0.1, 0.0), (0.6, -0.1, 0.0), (0.6, -0.6, 0.0), (-0.6, -0.6, 0.0), (0.0, -0.3, 0.0),
+                   (-1.2, 0.3, 0.0), (1.2, -0.9, 0.2)]
+        motion = LookAroundHead(eye, tuple((0.6 * i, t) for i, t in enumerate(targets)))
     times = np.arange(n) / 30.0
     return camera.color, times, [renderer.render(motion.T_world_camera(t)) for t in times]
 
@@ -299,7 +304,8 @@ def main(argv=None) -> dict:
     if not args.accuracy:
         speed = []
         for resolution, head, noise in (((1280, 720), "sway", 2.0), ((1920, 1080), "sway", 2.0),
-                                        ((1920, 1080), "look-around", 2.0), ((1920, 1080), "sway", 6.0)):
+                                        ((1920, 1080), "look-around", 2.0), ((1920, 1080), "fast look-around", 2.0),
+                                        ((1920, 1080), "sway", 6.0)):
             row = measure_speed(resolution, args.frames or 120, head=head, image_noise_std=noise, params=params)
             speed.append(row)
             print(f"{row['resolution']} {head}, image noise {noise:g}: ours median {row['ours']['median_ms']:.2f} ms "

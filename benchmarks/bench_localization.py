@@ -3,7 +3,8 @@
 Run ``python -m benchmarks.bench_localization`` (speed and accuracy, a few minutes) or with ``--speed`` /
 ``--accuracy`` for one part; ``--frames N`` sets the sequence length (default 120 for speed, 100 for accuracy).
 ``--method pnp`` (no depth stage) and ``--depth-grid N`` (depth samples per marker side) show what the speed part's
-step costs without the depth stage or with fewer samples.
+step costs without the depth stage or with fewer samples; ``--no-last-seen-search`` what tracking finds without
+searching lost markers where they were last seen.
 
 Speed (``measure_speed``): a simulated head sways in front of the thesis table at 2 m (other scenes: it turns
 between targets, 0.8 s each, and faster, 0.6 s each with two targets beyond the table; a noisier image); for every frame, in the same loop, the baseline is one
@@ -40,7 +41,7 @@ from pupil_plugin.core.camera import CameraIntrinsics
 from pupil_plugin.core.horn import horn_absolute_orientation
 from pupil_plugin.core.localization import HeadsetLocalizer, LocalizerParams, MarkerMap
 from pupil_plugin.core.marker_depth import MarkerDepthParams
-from pupil_plugin.core.markers import make_aruco_detector
+from pupil_plugin.core.markers import TrackingParams, make_aruco_detector
 from pupil_plugin.core.workspace import default_workspace_path, load_workspace
 from pupil_plugin.simulator.head_motion import LookAroundHead, SwayingHead, default_head_pose
 from pupil_plugin.simulator.render_world import WorldRenderer
@@ -294,13 +295,16 @@ def main(argv=None) -> dict:
     parser.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads for both (default: OpenCV's)")
     parser.add_argument("--method", choices=("fused", "horn", "pnp"), default="fused",
                         help="the step's pose method for the speed part (pnp: no depth stage at all)")
+    parser.add_argument("--no-last-seen-search", action="store_true",
+                        help="tracking does not search a lost marker where it was last seen (TrackingParams)")
     parser.add_argument("--depth-grid", type=int, default=MarkerDepthParams().grid,
                         help="depth samples per marker side for the speed part (default %(default)s)")
     args = parser.parse_args(argv)
     if args.threads is not None:
         cv2.setNumThreads(args.threads)
     results = {"opencv": cv2.__version__, "method": args.method, "depth_grid": args.depth_grid}
-    params = LocalizerParams(method=args.method, depth=MarkerDepthParams(grid=args.depth_grid))
+    params = LocalizerParams(method=args.method, depth=MarkerDepthParams(grid=args.depth_grid),
+                             tracking=TrackingParams(search_last_seen=not args.no_last_seen_search))
     if not args.accuracy:
         speed = []
         for resolution, head, noise in (((1280, 720), "sway", 2.0), ((1920, 1080), "sway", 2.0),

@@ -254,6 +254,11 @@ def test_a_marker_whose_prediction_overshoots_is_found_where_it_was_last_seen():
     assert not detections.full_frame
     assert sorted(detections.ids.tolist()) == [0, 1, 2]
     np.testing.assert_allclose(detections.corners_px[detections.ids.tolist().index(1)], now[1][1], atol=0.3)
+    # Switched off, the overshot prediction alone is searched, and marker 1 is missed in this frame.
+    blind = TrackingMarkerDetector(intrinsics_for(size), params=TrackingParams(discovery_grid=(0, 0),
+                                                                               search_last_seen=False))
+    blind.detect(render(size, seen), np.array([0, 1, 2]), np.array([c for _i, c in seen]))
+    assert sorted(blind.detect(render(size, now), np.array([0, 1, 2]), overshot).ids.tolist()) == [0, 2]
 
 
 def test_a_wrong_expectation_is_not_confirmed():

@@ -698,6 +698,9 @@ class TrackingParams:
         scanned in the same call.
     refine_corners : bool
         Refine detected corners on the marker edges (:func:`refine_corners`).
+    search_last_seen : bool
+        A lost marker that the caller expected elsewhere is searched for where it was last seen too: a prediction
+        that overshoots a fast head turn is wrong by more than the region's padding.
     """
 
     track_search_px: float = 5.0
@@ -710,6 +713,7 @@ class TrackingParams:
     lost_retry_max_frames: int = 8
     min_found_fraction: float = 0.3
     refine_corners: bool = True
+    search_last_seen: bool = True
 
     def __post_init__(self):
         if not self.track_search_px > 0:
@@ -864,7 +868,7 @@ class TrackingMarkerDetector:
         seen too. A prediction that overshoots a fast head turn is wrong by more than the region's padding, while
         the last place is wrong by one frame's motion."""
         state = self._state
-        if len(state.ids) == 0:
+        if len(state.ids) == 0 or not self.params.search_last_seen:
             return corners
         row_of = {marker_id: row for row, marker_id in enumerate(state.ids.tolist())}
         rows = [row_of[i] for i in ids.tolist() if i in row_of]

@@ -10,7 +10,8 @@ import time
 import msgpack
 import pytest
 import zenoh
-from test_daemon_support import ROBOT_ID, DaemonProcess, TrackerProcess, TrackerSession, free_port, write_config
+from test_daemon_support import (ROBOT_ID, DaemonProcess, TrackerProcess, TrackerSession, _wait_for, free_port,
+                                  write_config)
 
 from shared.keys import TrackerKeys
 from shared.messages import ArmMode, CommandKind
@@ -93,12 +94,25 @@ def test_unsafe_goals_are_refused_with_their_reason_and_never_move_the_arm(track
     assert all(s.goal_sequence != refusal.sequence for s in tracker.states)
 
 
+def _accepted(tracker, payload: bytes) -> None:
+    """Wait until the daemon executes the goal ``payload``; a refusal of it fails at once, naming the reason."""
+    sequence = _sequence_of(payload)
+
+    def answered():
+        tracker._drain()
+        refused = [r for r in tracker.refusals if r.sequence == sequence]
+        assert not refused, f"goal {sequence} refused: {refused[0].check}: {refused[0].reason}"
+        return any(s.goal_sequence == sequence for s in tracker.states)
+
+    _wait_for(answered, 10.0, f"goal {sequence} to be executed")
+
+
 def test_malformed_payloads_and_replays_are_refused_and_counted(tracker):
     settle(tracker, A)
     _, before = tracker.status()
     replay = tracker.make_goal(B, tracker.orientation)
     tracker.put_goal(replay)
-    tracker.wait_state(lambda s: s.goal_sequence == _sequence_of(replay))
+    _accepted(tracker, replay)
     bad = [(tracker.put_goal, b"\x93\x01\x02"),
            (tracker.put_command, b"not msgpack at all \xff"),
            (tracker.put_goal, msgpack.packb({"type": "goal_pose", "v": 9, "body": {}})),

@@ -24,6 +24,8 @@ class StabilityParams:
     min_coverage: float = 0.5  #: samples must span at least this fraction of the window
     outlier_k: float = 3.0
     min_outlier_distance_m: float = 0.02
+    #: With outlier_k ≥ 1/1.4826 at least half the samples are always inliers (their distance is at most the
+    #: median's), so the default 0.5 never refuses by itself; a higher fraction demands a steadier look.
     min_inlier_fraction: float = 0.5
     max_spread_m: float = 0.08  #: RMS scatter of the inliers; 1° gaze noise at 2 m is ≈ 3.5 cm
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import time
 
@@ -86,9 +87,21 @@ def goal(seq=1) -> GoalPose:
                     quality=0.9, tracker_id="t1")
 
 
-def link_for(port) -> ZenohLink:
+def link_for(port, **kwargs) -> ZenohLink:
     cfg = TransportConfig.from_dict({"connect": [f"tcp/127.0.0.1:{port}"]}, role="tracker")
-    return ZenohLink(cfg, KEYS, retry_s=0.1)
+    return ZenohLink(cfg, KEYS, retry_s=0.1, **kwargs)
+
+
+@contextlib.contextmanager
+def daemon_and_link(port, **kwargs):
+    """A fake daemon and a started link to it, both closed afterwards."""
+    daemon = FakeDaemon(port)
+    link = link_for(port, **kwargs).start()
+    try:
+        yield daemon, link
+    finally:
+        link.close()
+        daemon.close()
 
 
 @pytest.fixture
@@ -147,10 +160,7 @@ def test_daemon_liveliness_loss_is_seen_and_closing_withdraws_the_token(port):
 
 def test_a_host_loop_that_stops_ticking_withdraws_the_token_until_it_ticks_again(port):
     # The lease sees a frozen process only; a hung host loop keeps the session alive, so the link watches it.
-    daemon = FakeDaemon(port)
-    cfg = TransportConfig.from_dict({"connect": [f"tcp/127.0.0.1:{port}"]}, role="tracker")
-    link = ZenohLink(cfg, KEYS, retry_s=0.1, host_silence_s=1.0).start()
-    try:
+    with daemon_and_link(port, host_silence_s=1.0) as (daemon, link):
         assert daemon.tracker_token_events(want=True) == KEYS.alive
         assert daemon.tracker_token_events(timeout_s=1.5, want=False) is None  # before the first tick: kept
         for _ in range(30):  # a loop that runs keeps it (ticks 0.05 s apart, far inside the 1 s)
@@ -161,23 +171,14 @@ def test_a_host_loop_that_stops_ticking_withdraws_the_token_until_it_ticks_again
         assert link.wait_for(lambda s: "stalled" in s.detail, 5), link.status
         link.tick()  # the loop runs again
         assert daemon.tracker_token_events(want=True) == KEYS.alive
-    finally:
-        link.close()
-        daemon.close()
 
 
 def test_without_host_silence_the_token_needs_no_tick(port):
-    daemon = FakeDaemon(port)
-    link = link_for(port).start()
-    try:
+    with daemon_and_link(port) as (daemon, _link):
         assert daemon.tracker_token_events(want=True) == KEYS.alive
         assert daemon.tracker_token_events(timeout_s=0.6, want=False) is None
-    finally:
-        link.close()
-        daemon.close()
     with pytest.raises(ValueError, match="host_silence_s"):
-        ZenohLink(TransportConfig.from_dict({"connect": [f"tcp/127.0.0.1:{port}"]}, role="tracker"), KEYS,
-                  host_silence_s=0.0)
+        link_for(port, host_silence_s=0.0)
 
 
 def test_no_daemon_reports_why_and_connects_once_it_starts(port):
